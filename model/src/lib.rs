@@ -1,0 +1,1 @@
+//! The WorldFly model (not yet: see issue 4).

@@ -1,0 +1,1 @@
+//! worldfly-server library (not yet: see issue 6).

@@ -1,0 +1,1 @@
+//! The Urban Canyon Traversal simulator (not yet: see issue 3).
