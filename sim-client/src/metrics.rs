@@ -1,0 +1,405 @@
+//! Navigation metrics, each a small unit with one definition (habitat-lab style).
+//!
+//! Definitions follow `shared/reference/benchmark-conventions.md`: let `g` be the
+//! goal, `p_0..p_T` the visited positions (collision-free ones only: on a
+//! collision the UAV stays at the last safe position), `P` the agent's path
+//! length, `L` the expert's path length and `r` the success radius.
+//!
+//! - NE = |p_T - g| (3D Euclidean)
+//! - success S = [episode not ended by collision] * [|p_T - g| < r]. The paper
+//!   counts an episode as a success when its final position is within r; a
+//!   collision is a failure by our convention (the paper's simulator ignored them).
+//! - OSR = [min_i |p_i - g| < r]
+//! - SPL = S * L / max(L, P) (habitat's clamped form, so it never exceeds 1)
+//!
+//! Each per-episode unit is a pure function, so it can be tested against a
+//! hand-computed case; [`Summary`] aggregates recorded episodes.
+
+use serde::{Deserialize, Serialize};
+
+/// Success radius of the WorldFly paper (OpenFly and AerialVLN use 20 m).
+pub const DEFAULT_SUCCESS_RADIUS: f64 = 12.0;
+
+/// Why an episode ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EndedBy {
+    /// The policy chose Stop.
+    Stop,
+    /// The policy's vector matched no row of the action table; executed as Stop,
+    /// recorded separately so it is never a silent stop.
+    InvalidAction,
+    /// The motion segment came within the safety margin of a building or the ground.
+    Collision,
+    /// The step cap was reached.
+    MaxSteps,
+}
+
+impl EndedBy {
+    /// All reasons, in the order reports list them.
+    pub const ALL: [EndedBy; 4] = [EndedBy::Stop, EndedBy::InvalidAction, EndedBy::Collision, EndedBy::MaxSteps];
+
+    /// The snake_case name used in JSON files.
+    pub fn name(self) -> &'static str {
+        match self {
+            EndedBy::Stop => "stop",
+            EndedBy::InvalidAction => "invalid_action",
+            EndedBy::Collision => "collision",
+            EndedBy::MaxSteps => "max_steps",
+        }
+    }
+}
+
+fn distance(a: [f64; 3], b: [f64; 3]) -> f64 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+}
+
+/// NE: distance from the final position to the goal. An empty trajectory has no
+/// final position; it is reported as infinitely far (never happens in the loop,
+/// which always records the start).
+pub fn navigation_error(positions: &[[f64; 3]], goal: [f64; 3]) -> f64 {
+    positions.last().map_or(f64::INFINITY, |p| distance(*p, goal))
+}
+
+/// S: final position strictly inside the radius and the episode not ended by a collision.
+pub fn success(positions: &[[f64; 3]], goal: [f64; 3], ended_by: EndedBy, radius: f64) -> bool {
+    ended_by != EndedBy::Collision && navigation_error(positions, goal) < radius
+}
+
+/// OSR's per-episode term: some visited position was strictly inside the radius.
+pub fn oracle_success(positions: &[[f64; 3]], goal: [f64; 3], radius: f64) -> bool {
+    positions.iter().any(|p| distance(*p, goal) < radius)
+}
+
+/// P: sum of the distances between consecutive visited positions (turns add nothing).
+pub fn path_length(positions: &[[f64; 3]]) -> f64 {
+    positions.windows(2).map(|w| distance(w[0], w[1])).sum()
+}
+
+/// SPL's per-episode term, clamped: S * L / max(L, P). With L <= 0 (a goal at the
+/// start) a success scores 1.
+pub fn spl(success: bool, expert_length: f64, agent_length: f64) -> f64 {
+    if !success {
+        return 0.0;
+    }
+    let denominator = expert_length.max(agent_length);
+    if denominator <= 0.0 {
+        1.0
+    } else {
+        (expert_length.max(0.0) / denominator).clamp(0.0, 1.0)
+    }
+}
+
+/// One finished episode, as written to a line of `episodes.jsonl`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeRecord {
+    /// Episode id within its split.
+    pub id: String,
+    pub success: bool,
+    /// Oracle success (some visited position inside the radius).
+    pub oracle_success: bool,
+    /// NE in metres (3D).
+    pub ne: f64,
+    pub spl: f64,
+    /// Actions executed, the final Stop included.
+    pub steps: usize,
+    /// P, metres.
+    pub path_length: f64,
+    /// L, metres (the A* expert's path length).
+    pub expert_length: f64,
+    pub ended_by: EndedBy,
+    pub goal: [f64; 3],
+    /// Visited collision-free positions, the start first.
+    pub positions: Vec<[f64; 3]>,
+}
+
+impl EpisodeRecord {
+    /// Score a finished trajectory with every per-episode unit.
+    pub fn score(
+        id: impl Into<String>,
+        positions: Vec<[f64; 3]>,
+        goal: [f64; 3],
+        expert_length: f64,
+        ended_by: EndedBy,
+        steps: usize,
+        radius: f64,
+    ) -> Self {
+        let ok = success(&positions, goal, ended_by, radius);
+        let p = path_length(&positions);
+        EpisodeRecord {
+            id: id.into(),
+            success: ok,
+            oracle_success: oracle_success(&positions, goal, radius),
+            ne: navigation_error(&positions, goal),
+            spl: spl(ok, expert_length, p),
+            steps,
+            path_length: p,
+            expert_length,
+            ended_by,
+            goal,
+            positions,
+        }
+    }
+}
+
+/// Counts of episodes per end reason; every reason is always present.
+#[derive(Debug, Clone, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct EndedByCounts {
+    pub stop: usize,
+    pub invalid_action: usize,
+    pub collision: usize,
+    pub max_steps: usize,
+}
+
+impl EndedByCounts {
+    fn add(&mut self, reason: EndedBy) {
+        match reason {
+            EndedBy::Stop => self.stop += 1,
+            EndedBy::InvalidAction => self.invalid_action += 1,
+            EndedBy::Collision => self.collision += 1,
+            EndedBy::MaxSteps => self.max_steps += 1,
+        }
+    }
+}
+
+/// Mean NE / SR / SPL of a group of episodes (one length third).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GroupMetrics {
+    pub episodes: usize,
+    pub ne: f64,
+    pub sr: f64,
+    pub spl: f64,
+}
+
+impl GroupMetrics {
+    fn of(records: &[&EpisodeRecord]) -> Self {
+        let n = records.len();
+        GroupMetrics {
+            episodes: n,
+            ne: mean(records.iter().map(|r| r.ne)),
+            sr: mean(records.iter().map(|r| f64::from(u8::from(r.success)))),
+            spl: mean(records.iter().map(|r| r.spl)),
+        }
+    }
+}
+
+/// The paper's path-length analysis: thirds by expert length.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ByLength {
+    pub short: GroupMetrics,
+    pub medium: GroupMetrics,
+    pub long: GroupMetrics,
+}
+
+/// Mean of the values; 0 for none (a summary of zero episodes reports zeros, not NaN,
+/// so that the JSON stays valid).
+fn mean(values: impl Iterator<Item = f64>) -> f64 {
+    let (sum, n) = values.fold((0.0, 0usize), |(s, n), v| (s + v, n + 1));
+    if n == 0 {
+        0.0
+    } else {
+        sum / n as f64
+    }
+}
+
+/// Split records into short / medium / long thirds by expert length (ties by id,
+/// so the split is deterministic). Sizes are n/3, n/3 and the rest.
+pub fn length_thirds(records: &[EpisodeRecord]) -> [Vec<&EpisodeRecord>; 3] {
+    let mut sorted: Vec<&EpisodeRecord> = records.iter().collect();
+    sorted.sort_by(|a, b| a.expert_length.total_cmp(&b.expert_length).then_with(|| a.id.cmp(&b.id)));
+    let third = sorted.len() / 3;
+    let long = sorted.split_off(2 * third);
+    let medium = sorted.split_off(third);
+    [sorted, medium, long]
+}
+
+/// `summary.json`: the aggregate over all recorded episodes. Rates are fractions in [0, 1].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Summary {
+    pub split: String,
+    pub policy: String,
+    pub episodes: usize,
+    pub success_radius: f64,
+    pub ne: f64,
+    pub sr: f64,
+    pub osr: f64,
+    pub spl: f64,
+    pub collision_rate: f64,
+    pub mean_steps: f64,
+    pub mean_path_length: f64,
+    pub ended_by: EndedByCounts,
+    pub by_length: ByLength,
+}
+
+impl Summary {
+    /// Aggregate recorded episodes.
+    pub fn from_records(split: &str, policy: &str, success_radius: f64, records: &[EpisodeRecord]) -> Self {
+        let mut ended_by = EndedByCounts::default();
+        for r in records {
+            ended_by.add(r.ended_by);
+        }
+        let [short, medium, long] = length_thirds(records);
+        let rate = |f: fn(&EpisodeRecord) -> bool| mean(records.iter().map(|r| f64::from(u8::from(f(r)))));
+        Summary {
+            split: split.to_string(),
+            policy: policy.to_string(),
+            episodes: records.len(),
+            success_radius,
+            ne: mean(records.iter().map(|r| r.ne)),
+            sr: rate(|r| r.success),
+            osr: rate(|r| r.oracle_success),
+            spl: mean(records.iter().map(|r| r.spl)),
+            collision_rate: rate(|r| r.ended_by == EndedBy::Collision),
+            mean_steps: mean(records.iter().map(|r| r.steps as f64)),
+            mean_path_length: mean(records.iter().map(|r| r.path_length)),
+            ended_by,
+            by_length: ByLength {
+                short: GroupMetrics::of(&short),
+                medium: GroupMetrics::of(&medium),
+                long: GroupMetrics::of(&long),
+            },
+        }
+    }
+
+    /// A table in the layout of the paper's Table 1 (NE in metres, rates in percent),
+    /// followed by the path-length breakdown.
+    pub fn table(&self) -> String {
+        let mut s = String::new();
+        s.push_str(&format!(
+            "split {} | policy {} | {} episodes | success radius {} m\n",
+            self.split, self.policy, self.episodes, self.success_radius
+        ));
+        s.push_str("  NE (m)   SR (%)  OSR (%)  SPL (%)  Coll (%)  Steps\n");
+        s.push_str(&format!(
+            "{:8.2} {:8.1} {:8.1} {:8.2} {:9.1} {:6.1}\n",
+            self.ne,
+            100.0 * self.sr,
+            100.0 * self.osr,
+            100.0 * self.spl,
+            100.0 * self.collision_rate,
+            self.mean_steps
+        ));
+        s.push_str(&format!(
+            "ended by: stop {}, invalid_action {}, collision {}, max_steps {}\n",
+            self.ended_by.stop, self.ended_by.invalid_action, self.ended_by.collision, self.ended_by.max_steps
+        ));
+        s.push_str("length   episodes   NE (m)   SR (%)  SPL (%)\n");
+        for (name, g) in [("short", &self.by_length.short), ("medium", &self.by_length.medium), ("long", &self.by_length.long)] {
+            s.push_str(&format!("{:<8} {:8} {:8.2} {:8.1} {:8.2}\n", name, g.episodes, g.ne, 100.0 * g.sr, 100.0 * g.spl));
+        }
+        s
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const G: [f64; 3] = [10.0, 0.0, 10.0];
+
+    #[test]
+    fn navigation_error_is_3d() {
+        // Final position 3 m east and 4 m up of the goal's ground projection offset.
+        let ps = [[0.0, 0.0, 10.0], [13.0, 0.0, 14.0]];
+        assert!((navigation_error(&ps, G) - 5.0).abs() < 1e-12);
+        assert_eq!(navigation_error(&[], G), f64::INFINITY);
+    }
+
+    #[test]
+    fn success_is_strictly_inside_and_not_a_collision() {
+        let inside = [[0.0, 0.0, 10.0], [10.0, 11.9, 10.0]];
+        let on_edge = [[0.0, 0.0, 10.0], [10.0, 12.0, 10.0]];
+        assert!(success(&inside, G, EndedBy::Stop, 12.0));
+        assert!(success(&inside, G, EndedBy::MaxSteps, 12.0), "the paper scores the final position");
+        assert!(success(&inside, G, EndedBy::InvalidAction, 12.0), "an invalid vector executes Stop");
+        assert!(!success(&inside, G, EndedBy::Collision, 12.0));
+        assert!(!success(&on_edge, G, EndedBy::Stop, 12.0));
+        assert!(success(&on_edge, G, EndedBy::Stop, 20.0), "the radius is a parameter");
+    }
+
+    #[test]
+    fn oracle_success_looks_at_every_position() {
+        let passed_by = [[0.0, 0.0, 10.0], [10.0, 1.0, 10.0], [40.0, 0.0, 10.0]];
+        assert!(oracle_success(&passed_by, G, 12.0));
+        assert!(!success(&passed_by, G, EndedBy::Stop, 12.0));
+        assert!(!oracle_success(&[[40.0, 0.0, 10.0]], G, 12.0));
+    }
+
+    #[test]
+    fn path_length_sums_segments() {
+        let ps = [[0.0, 0.0, 0.0], [3.0, 0.0, 0.0], [3.0, 0.0, 0.0], [3.0, 4.0, 0.0]];
+        assert!((path_length(&ps) - 7.0).abs() < 1e-12);
+        assert_eq!(path_length(&ps[..1]), 0.0);
+    }
+
+    #[test]
+    fn spl_is_clamped_and_zero_on_failure() {
+        assert_eq!(spl(false, 50.0, 50.0), 0.0);
+        assert!((spl(true, 50.0, 100.0) - 0.5).abs() < 1e-12);
+        // A path shorter than the expert's (e.g. stopping early inside the radius)
+        // would give L/P > 1 in OpenFly's form; the clamped form gives 1.
+        assert_eq!(spl(true, 50.0, 30.0), 1.0);
+        assert_eq!(spl(true, 0.0, 0.0), 1.0);
+    }
+
+    #[test]
+    fn stop_at_step_zero() {
+        // Stop before moving: one position, one step (the Stop), path length 0.
+        let far = EpisodeRecord::score("a", vec![[-20.0, 0.0, 10.0]], G, 60.0, EndedBy::Stop, 1, 12.0);
+        assert!(!far.success);
+        assert!((far.ne - 30.0).abs() < 1e-12);
+        assert_eq!(far.spl, 0.0);
+        assert_eq!(far.path_length, 0.0);
+        // Goal within the radius of the start: success with P = 0 < L, SPL clamps to 1.
+        let near = EpisodeRecord::score("b", vec![[5.0, 0.0, 10.0]], G, 6.0, EndedBy::Stop, 1, 12.0);
+        assert!(near.success);
+        assert_eq!(near.spl, 1.0);
+    }
+
+    #[test]
+    fn collision_scores_from_last_safe_position() {
+        let r = EpisodeRecord::score("c", vec![[0.0, 0.0, 10.0], [9.0, 0.0, 10.0]], G, 9.0, EndedBy::Collision, 2, 12.0);
+        assert!(!r.success);
+        assert!(r.oracle_success);
+        assert!((r.ne - 1.0).abs() < 1e-12);
+        assert_eq!(r.spl, 0.0);
+    }
+
+    fn rec(id: &str, expert_length: f64, success: bool, ended_by: EndedBy) -> EpisodeRecord {
+        let end = if success { [10.0, 0.0, 10.0] } else { [40.0, 0.0, 10.0] };
+        EpisodeRecord::score(id, vec![[10.0, 0.0, 40.0], end], G, expert_length, ended_by, 4, 12.0)
+    }
+
+    #[test]
+    fn summary_hand_computed() {
+        let records = vec![
+            rec("e0", 30.0, true, EndedBy::Stop),        // P = 30 = L, SPL 1
+            rec("e1", 100.0, false, EndedBy::Collision), // NE 30
+            rec("e2", 50.0, false, EndedBy::MaxSteps),   // NE 30
+            rec("e3", 15.0, true, EndedBy::InvalidAction), // P = 30 > L = 15: SPL 0.5
+        ];
+        let s = Summary::from_records("easy", "test", 12.0, &records);
+        assert_eq!(s.episodes, 4);
+        assert!((s.sr - 0.5).abs() < 1e-12);
+        assert!((s.osr - 0.5).abs() < 1e-12);
+        assert!((s.spl - 0.375).abs() < 1e-12);
+        assert!((s.ne - 15.0).abs() < 1e-12);
+        assert!((s.collision_rate - 0.25).abs() < 1e-12);
+        assert_eq!(s.ended_by, EndedByCounts { stop: 1, invalid_action: 1, collision: 1, max_steps: 1 });
+        // Thirds of 4: 1 short (e3, L=15), 1 medium (e0, L=30), 2 long (e2, e1).
+        assert_eq!(s.by_length.short.episodes, 1);
+        assert_eq!(s.by_length.short.spl, 0.5);
+        assert_eq!(s.by_length.medium.sr, 1.0);
+        assert_eq!(s.by_length.long.episodes, 2);
+        assert_eq!(s.by_length.long.sr, 0.0);
+        assert!(s.table().contains("SR (%)"));
+    }
+
+    #[test]
+    fn empty_summary_is_all_zero() {
+        let s = Summary::from_records("hard", "random", 12.0, &[]);
+        assert_eq!(s.episodes, 0);
+        assert_eq!(s.sr, 0.0);
+        assert!(serde_json::to_string(&s).is_ok());
+    }
+}
