@@ -1,0 +1,392 @@
+//! The A* expert: the demonstration for every episode, and the L of SPL.
+//!
+//! Search space: the lattice of poses reachable from the start pose with the
+//! primitives (headings are the start yaw plus multiples of 30 degrees). Edges:
+//! the motion primitives, each collision-checked with the same [`Kinematics`] the
+//! evaluation uses, so a replayed demonstration can never collide. Cost: metres
+//! flown, plus a small per-action tie-break, so turns (0 m) are counted and, among
+//! equally long routes, the one with fewer actions wins (one 9 m step rather than
+//! three 3 m steps). The search stops at the first pose within the goal tolerance
+//! and appends Stop.
+//!
+//! Positions on the lattice are not on a grid (30 degree headings give irrational
+//! offsets), so duplicates are detected per (1 m cell, altitude level, heading);
+//! the positions themselves stay exact, which keeps replay bit-identical.
+//!
+//! Speed comes from the heuristic: the geodesic distance to the goal through the
+//! free space at flight altitude ([`DistanceField`]), computed by Dijkstra on a
+//! 2 m raster, which leads the search around street corners instead of flooding
+//! every street whose straight-line distance looks promising. It is discounted
+//! slightly (raster paths are a few percent longer than straight ones), so the
+//! search stays near-optimal.
+
+use std::cmp::Ordering;
+use std::collections::{BinaryHeap, HashMap};
+use std::time::Instant;
+
+use serde::{Deserialize, Serialize};
+use worldfly_proto::action::Primitive;
+
+use crate::pose::Pose;
+use crate::skeleton::Grid;
+use crate::uav::{apply, CollisionWorld, Kinematics, StepOutcome};
+
+/// Planner settings.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ExpertParams {
+    /// The expert stops at the first pose this close (3D) to the goal. Well inside
+    /// the 12 m success radius, so a replay always succeeds.
+    pub goal_tolerance: f64,
+    /// Duplicate-detection cell size in the ground plane, metres.
+    pub cell: f64,
+    /// Cost added per action (metres); breaks ties towards fewer actions.
+    pub tie_break: f64,
+    /// Give up after this many expansions (the episode is then discarded).
+    pub max_expansions: usize,
+    /// Whether Up/Down are edges. Episodes keep start and goal at one altitude;
+    /// vertical moves could then only overfly low buildings, which would turn the
+    /// canyon benchmark into a roof-top one, so they are off by default.
+    pub allow_vertical: bool,
+    /// Altitude band for vertical moves, metres (used when `allow_vertical`).
+    pub min_altitude: f64,
+    pub max_altitude: f64,
+}
+
+impl Default for ExpertParams {
+    fn default() -> Self {
+        ExpertParams {
+            goal_tolerance: 3.0,
+            cell: 1.0,
+            tie_break: 0.01,
+            max_expansions: 400_000,
+            allow_vertical: false,
+            min_altitude: 3.0,
+            max_altitude: 60.0,
+        }
+    }
+}
+
+/// A demonstration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ExpertPlan {
+    /// The primitives, ending with Stop.
+    pub actions: Vec<Primitive>,
+    /// Pose before each action (so `poses[0]` is the start, `poses.len() == actions.len()`).
+    pub poses: Vec<Pose>,
+    /// Metres flown (the L of SPL).
+    pub length: f64,
+    /// Search statistics.
+    pub expansions: usize,
+    pub planning_ms: f64,
+}
+
+/// Why no demonstration was found.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum PlanError {
+    #[error("the start pose {0:?} is already in collision")]
+    StartInCollision([f64; 3]),
+    #[error("no collision-free route to the goal {goal:?} within {expansions} expansions")]
+    NoRoute { goal: [f64; 3], expansions: usize },
+}
+
+/// Free cells of the flight level: `true` where a UAV at `altitude` keeps the
+/// clearance. Checked at cell centres with a margin reduced by half a cell
+/// diagonal, so the raster errs on the free side (the field stays a lower bound).
+pub fn flight_free_space(world: &dyn CollisionWorld, min: [f64; 2], max: [f64; 2], altitude: f64, margin: f64, resolution: f64) -> Grid {
+    let mut g = Grid::empty(min, max, resolution);
+    let m = (margin - resolution * std::f64::consts::FRAC_1_SQRT_2).max(0.0);
+    for j in 0..g.height {
+        for i in 0..g.width {
+            let c = g.center(i, j);
+            let p = [c[0], c[1], altitude];
+            let free = !world.segment_collides(p, p, m);
+            g.set(i, j, free);
+        }
+    }
+    g
+}
+
+/// Geodesic distance to one goal through a free-space raster (16-neighbour
+/// Dijkstra: errors of a few percent against straight lines).
+#[derive(Debug, Clone)]
+pub struct DistanceField {
+    grid: Grid,
+    dist: Vec<f32>,
+}
+
+impl DistanceField {
+    pub fn to_goal(free: &Grid, goal: [f64; 2]) -> Self {
+        let (w, h) = (free.width, free.height);
+        let mut dist = vec![f32::INFINITY; w * h];
+        let mut heap = BinaryHeap::new();
+        // Seed the goal cell (even if the raster thinks it occupied).
+        if let Some((i, j)) = free.cell_of(goal) {
+            let c = free.center(i, j);
+            let d0 = ((c[0] - goal[0]).powi(2) + (c[1] - goal[1]).powi(2)).sqrt() as f32;
+            dist[j * w + i] = d0;
+            heap.push(HeapItem(d0 as f64, j * w + i));
+        }
+        const STEPS: [(i64, i64); 16] = [
+            (1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1),
+            (2, 1), (2, -1), (-2, 1), (-2, -1), (1, 2), (1, -2), (-1, 2), (-1, -2),
+        ];
+        let r = free.resolution;
+        while let Some(HeapItem(d, k)) = heap.pop() {
+            if d as f32 > dist[k] {
+                continue;
+            }
+            let (i, j) = ((k % w) as i64, (k / w) as i64);
+            for (di, dj) in STEPS {
+                let (ni, nj) = (i + di, j + dj);
+                if !free.get_signed(ni, nj) {
+                    continue;
+                }
+                // Knight moves also need the two cells they cut through.
+                if di.abs() == 2 && !(free.get_signed(i + di / 2, j) && free.get_signed(i + di / 2, j + dj)) {
+                    continue;
+                }
+                if dj.abs() == 2 && !(free.get_signed(i, j + dj / 2) && free.get_signed(i + di, j + dj / 2)) {
+                    continue;
+                }
+                if di.abs() == 1 && dj.abs() == 1 && !(free.get_signed(i + di, j) || free.get_signed(i, j + dj)) {
+                    continue;
+                }
+                let nd = d + r * ((di * di + dj * dj) as f64).sqrt();
+                let nk = nj as usize * w + ni as usize;
+                if (nd as f32) < dist[nk] {
+                    dist[nk] = nd as f32;
+                    heap.push(HeapItem(nd, nk));
+                }
+            }
+        }
+        DistanceField { grid: free.clone(), dist }
+    }
+
+    /// Geodesic distance estimate from a point (infinite in unreachable cells,
+    /// `None` outside the raster).
+    pub fn at(&self, p: [f64; 2]) -> Option<f64> {
+        self.grid.cell_of(p).map(|(i, j)| self.dist[j * self.grid.width + i] as f64)
+    }
+}
+
+#[derive(PartialEq)]
+struct HeapItem(f64, usize);
+impl Eq for HeapItem {}
+impl PartialOrd for HeapItem {
+    fn partial_cmp(&self, o: &Self) -> Option<Ordering> {
+        Some(self.cmp(o))
+    }
+}
+impl Ord for HeapItem {
+    fn cmp(&self, o: &Self) -> Ordering {
+        o.0.total_cmp(&self.0).then_with(|| o.1.cmp(&self.1))
+    }
+}
+
+fn dist3(a: [f64; 3], b: [f64; 3]) -> f64 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+}
+
+/// Discount on the raster distance: 16-neighbour paths overestimate straight
+/// lines by up to ~2.7%, and the goal cell is up to a cell away.
+const FIELD_DISCOUNT: f64 = 0.97;
+
+struct SearchNode {
+    pose: Pose,
+    parent: u32,
+    action: Primitive,
+    g: f64,
+    length: f64,
+}
+
+/// Plan a demonstration from `start` to `goal`. `field` (optional) is the
+/// geodesic heuristic for this goal at the flight altitude.
+pub fn plan(
+    kin: &Kinematics<'_>,
+    start: Pose,
+    goal: [f64; 3],
+    field: Option<&DistanceField>,
+    params: &ExpertParams,
+) -> Result<ExpertPlan, PlanError> {
+    let t0 = Instant::now();
+    if kin.motion_collides(start.position, start.position) {
+        return Err(PlanError::StartInCollision(start.position));
+    }
+    let tol = params.goal_tolerance;
+    let heuristic = |p: [f64; 3]| -> f64 {
+        let straight = dist3(p, goal) - tol;
+        let geodesic = field
+            .and_then(|f| f.at([p[0], p[1]]).map(|d| FIELD_DISCOUNT * d - tol - 2.0 * f.grid.resolution))
+            .unwrap_or(0.0);
+        straight.max(geodesic).max(0.0)
+    };
+    let step_heading = std::f64::consts::PI / 6.0;
+    let key = |pose: &Pose| -> (i64, i64, i64, i64) {
+        let h = ((pose.yaw - start.yaw) / step_heading).round() as i64;
+        (
+            (pose.position[0] / params.cell).floor() as i64,
+            (pose.position[1] / params.cell).floor() as i64,
+            (pose.position[2] / 3.0).round() as i64,
+            h.rem_euclid(12),
+        )
+    };
+    let mut edges: Vec<Primitive> = vec![
+        Primitive::Forward9m,
+        Primitive::Forward6m,
+        Primitive::Forward3m,
+        Primitive::TurnLeft30,
+        Primitive::TurnRight30,
+        Primitive::Left3m,
+        Primitive::Right3m,
+    ];
+    if params.allow_vertical {
+        edges.push(Primitive::Up3m);
+        edges.push(Primitive::Down3m);
+    }
+
+    let mut nodes: Vec<SearchNode> = vec![SearchNode { pose: start, parent: u32::MAX, action: Primitive::Stop, g: 0.0, length: 0.0 }];
+    let mut best: HashMap<(i64, i64, i64, i64), f64> = HashMap::new();
+    best.insert(key(&start), 0.0);
+    let mut open = BinaryHeap::new();
+    open.push(HeapItem(heuristic(start.position), 0));
+    let mut expansions = 0usize;
+    while let Some(HeapItem(_, k)) = open.pop() {
+        let (pose, g) = (nodes[k].pose, nodes[k].g);
+        if best.get(&key(&pose)).is_some_and(|&b| g > b) {
+            continue;
+        }
+        if dist3(pose.position, goal) <= tol {
+            return Ok(reconstruct(&nodes, k, expansions, t0));
+        }
+        expansions += 1;
+        if expansions > params.max_expansions {
+            break;
+        }
+        for &a in &edges {
+            let next = match a {
+                Primitive::TurnLeft30 | Primitive::TurnRight30 => apply(pose, a),
+                _ => {
+                    let cand = apply(pose, a);
+                    if params.allow_vertical && (cand.position[2] < params.min_altitude || cand.position[2] > params.max_altitude) {
+                        continue;
+                    }
+                    match kin.step(pose, a) {
+                        StepOutcome::Moved(p) => p,
+                        _ => continue,
+                    }
+                }
+            };
+            let step_len = dist3(pose.position, next.position);
+            let ng = g + step_len + params.tie_break;
+            let kk = key(&next);
+            if best.get(&kk).is_some_and(|&b| b <= ng) {
+                continue;
+            }
+            best.insert(kk, ng);
+            nodes.push(SearchNode { pose: next, parent: k as u32, action: a, g: ng, length: nodes[k].length + step_len });
+            open.push(HeapItem(ng + heuristic(next.position), nodes.len() - 1));
+        }
+    }
+    Err(PlanError::NoRoute { goal, expansions })
+}
+
+fn reconstruct(nodes: &[SearchNode], goal_node: usize, expansions: usize, t0: Instant) -> ExpertPlan {
+    let mut actions = vec![Primitive::Stop];
+    let mut poses = vec![nodes[goal_node].pose];
+    let mut k = goal_node;
+    while nodes[k].parent != u32::MAX {
+        actions.push(nodes[k].action);
+        k = nodes[k].parent as usize;
+        poses.push(nodes[k].pose);
+    }
+    actions.reverse();
+    poses.reverse();
+    ExpertPlan {
+        actions,
+        poses,
+        length: nodes[goal_node].length,
+        expansions,
+        planning_ms: t0.elapsed().as_secs_f64() * 1e3,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::metrics::path_length;
+    use crate::uav::testworld::Boxes;
+
+    /// An L-shaped canyon: a street east along y = 0, then north along x = 60.
+    /// Solid blocks fill everything else in the 100 x 100 m area.
+    fn l_canyon() -> Boxes {
+        Boxes(vec![
+            [-20.0, 8.0, 52.0, 100.0, 40.0],   // north-west block, above the east street
+            [-20.0, -30.0, 120.0, -8.0, 40.0], // south of the east street
+            [68.0, -8.0, 120.0, 100.0, 40.0],  // east of the north street
+        ])
+    }
+
+    fn replay(kin: &Kinematics<'_>, start: Pose, actions: &[Primitive]) -> Vec<[f64; 3]> {
+        let mut pose = start;
+        let mut ps = vec![pose.position];
+        for &a in actions {
+            match kin.step(pose, a) {
+                StepOutcome::Moved(p) => {
+                    pose = p;
+                    ps.push(p.position);
+                }
+                StepOutcome::Stopped => break,
+                StepOutcome::Collided => panic!("replay collided at {a}"),
+            }
+        }
+        ps
+    }
+
+    #[test]
+    fn plans_around_a_corner_and_replays_without_collision() {
+        let world = l_canyon();
+        let kin = Kinematics::new(&world, 1.0);
+        let start = Pose::new([0.0, 0.0, 10.0], 0.0);
+        let goal = [60.0, 80.0, 10.0];
+        let free = flight_free_space(&world, [-20.0, -30.0], [120.0, 100.0], 10.0, 1.0, 2.0);
+        let field = DistanceField::to_goal(&free, [goal[0], goal[1]]);
+        let plan = plan(&kin, start, goal, Some(&field), &ExpertParams::default()).unwrap();
+        assert_eq!(plan.actions.last(), Some(&Primitive::Stop));
+        assert_eq!(plan.poses.len(), plan.actions.len());
+        let ps = replay(&kin, start, &plan.actions);
+        let end = *ps.last().unwrap();
+        assert!(dist3(end, goal) <= 3.0, "{end:?}");
+        assert!((path_length(&ps) - plan.length).abs() < 1e-9);
+        // The shortest route is about 60 + 80 = 140 m along the L (minus the
+        // tolerance, plus a little lattice slack).
+        assert!(plan.length > 125.0 && plan.length < 150.0, "{}", plan.length);
+        // It turns left (north) by 90 degrees in total.
+        let left = plan.actions.iter().filter(|a| **a == Primitive::TurnLeft30).count() as i64;
+        let right = plan.actions.iter().filter(|a| **a == Primitive::TurnRight30).count() as i64;
+        assert_eq!(left - right, 3);
+        // Long straight stretches use the 9 m step.
+        assert!(plan.actions.iter().filter(|a| **a == Primitive::Forward9m).count() >= 10);
+    }
+
+    #[test]
+    fn without_the_field_it_still_finds_the_route() {
+        let world = l_canyon();
+        let kin = Kinematics::new(&world, 1.0);
+        let start = Pose::new([0.0, 0.0, 10.0], 0.0);
+        let goal = [60.0, 40.0, 10.0];
+        let plan = plan(&kin, start, goal, None, &ExpertParams::default()).unwrap();
+        let ps = replay(&kin, start, &plan.actions);
+        assert!(dist3(*ps.last().unwrap(), goal) <= 3.0);
+    }
+
+    #[test]
+    fn an_enclosed_goal_is_reported() {
+        let world = Boxes(vec![[20.0, -10.0, 30.0, 10.0, 40.0]]);
+        let kin = Kinematics::new(&world, 1.0);
+        let params = ExpertParams { max_expansions: 2_000, ..ExpertParams::default() };
+        let err = plan(&kin, Pose::new([0.0, 0.0, 10.0], 0.0), [25.0, 0.0, 10.0], None, &params).unwrap_err();
+        assert!(matches!(err, PlanError::NoRoute { .. }), "{err}");
+        let err = plan(&kin, Pose::new([25.0, 0.0, 10.0], 0.0), [0.0, 0.0, 10.0], None, &params).unwrap_err();
+        assert!(matches!(err, PlanError::StartInCollision(_)));
+    }
+}
