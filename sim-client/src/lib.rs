@@ -7,6 +7,7 @@
 //! - [`skeleton`], [`graph`]: bird's-eye street raster, thinning, street graph, intersections.
 //! - [`uav`]: kinematics of the 10 primitives and the collision rule.
 //! - [`metrics`]: NE, SR, OSR, SPL, ... and the summary.
+//! - [`citygen`]: seeded procedural cities and the canonical benchmark maps.
 
 pub mod city;
 pub mod pose;
@@ -15,3 +16,4 @@ pub mod graph;
 pub mod metrics;
 pub mod skeleton;
 pub mod uav;
+pub mod citygen;
