@@ -1,0 +1,439 @@
+//! The evaluation loop (paper protocol) and its result files.
+//!
+//! Per episode: start at the episode's start pose; render the first-person frame;
+//! give the policy the instruction and the last 3 frames (the first repeated at
+//! the start); execute the FIRST action of the returned chunk; end on Stop, on an
+//! unmatched vector (`invalid_action`, executed as Stop), on a collision, or at
+//! the step cap (100); score with [`crate::metrics`].
+//!
+//! [`EpisodeRunner`] is the loop turned inside out (observe, then apply a chunk),
+//! so an async caller (the gRPC client of issue 7) can await the server between
+//! steps without a blocking trait; [`run_episode`] drives it with a [`Policy`].
+//!
+//! Files: every finished episode is appended to `DIR/episodes.jsonl` and flushed
+//! at once; `DIR/summary.json` is recomputed from that file after each episode,
+//! so a run killed at any moment loses at most the episode in flight, and
+//! `--resume` skips ids already recorded.
+
+use std::collections::{HashSet, VecDeque};
+use std::fs::{File, OpenOptions};
+use std::io::{BufRead, BufReader, Write};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use image::RgbImage;
+use worldfly_proto::action::{decode_action, Primitive};
+
+use crate::episodes::Episode;
+use crate::metrics::{EndedBy, EpisodeRecord, Summary, DEFAULT_SUCCESS_RADIUS};
+use crate::policy::{ActionChunk, Observation, Policy, PolicyError, HISTORY_FRAMES};
+use crate::pose::Pose;
+use crate::uav::{Kinematics, StepOutcome};
+
+/// Paper: at most 100 steps per episode.
+pub const DEFAULT_MAX_STEPS: usize = 100;
+
+/// Renders the first-person frame at a pose (one per map).
+pub trait Camera: Sync {
+    fn render(&self, pose: &Pose) -> RgbImage;
+}
+
+/// Protocol knobs.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EvalConfig {
+    pub max_steps: usize,
+    pub success_radius: f64,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        EvalConfig { max_steps: DEFAULT_MAX_STEPS, success_radius: DEFAULT_SUCCESS_RADIUS }
+    }
+}
+
+/// One episode in progress.
+pub struct EpisodeRunner<'a> {
+    pub episode: &'a Episode,
+    kin: Kinematics<'a>,
+    camera: Option<&'a dyn Camera>,
+    config: EvalConfig,
+    pose: Pose,
+    positions: Vec<[f64; 3]>,
+    yaws: Vec<f64>,
+    frames: VecDeque<Arc<RgbImage>>,
+    steps: usize,
+    ended_by: Option<EndedBy>,
+}
+
+impl<'a> EpisodeRunner<'a> {
+    /// Start the episode. With a camera, the first frame is rendered now and
+    /// repeated to fill the history.
+    pub fn new(episode: &'a Episode, kin: Kinematics<'a>, camera: Option<&'a dyn Camera>, config: EvalConfig) -> Self {
+        let pose = episode.start;
+        let mut r = EpisodeRunner {
+            episode,
+            kin,
+            camera,
+            config,
+            pose,
+            positions: vec![pose.position],
+            yaws: vec![pose.yaw],
+            frames: VecDeque::with_capacity(HISTORY_FRAMES),
+            steps: 0,
+            ended_by: None,
+        };
+        if let Some(cam) = camera {
+            let f = Arc::new(cam.render(&pose));
+            for _ in 0..HISTORY_FRAMES {
+                r.frames.push_back(f.clone());
+            }
+        }
+        r
+    }
+
+    pub fn pose(&self) -> Pose {
+        self.pose
+    }
+    pub fn steps(&self) -> usize {
+        self.steps
+    }
+    /// `Some` once the episode is over.
+    pub fn ended_by(&self) -> Option<EndedBy> {
+        self.ended_by
+    }
+    /// The history frames, oldest first (empty without a camera).
+    pub fn frames(&self) -> Vec<Arc<RgbImage>> {
+        self.frames.iter().cloned().collect()
+    }
+    /// Visited positions and yaws so far (collision-free ones).
+    pub fn positions(&self) -> &[[f64; 3]] {
+        &self.positions
+    }
+    pub fn yaws(&self) -> &[f64] {
+        &self.yaws
+    }
+
+    /// Execute the first action of `chunk`. Returns the end reason once the
+    /// episode is over (and keeps returning it).
+    pub fn apply(&mut self, chunk: &ActionChunk) -> Option<EndedBy> {
+        if self.ended_by.is_some() {
+            return self.ended_by;
+        }
+        let first = match chunk {
+            ActionChunk::Primitives(v) => v.first().copied(),
+            ActionChunk::Vectors(v) => v.first().and_then(|x| {
+                let d = decode_action(x);
+                d.valid.then_some(d.primitive)
+            }),
+        };
+        self.steps += 1;
+        let Some(action) = first else {
+            self.ended_by = Some(EndedBy::InvalidAction);
+            return self.ended_by;
+        };
+        match self.kin.step(self.pose, action) {
+            StepOutcome::Stopped => self.ended_by = Some(EndedBy::Stop),
+            StepOutcome::Collided => self.ended_by = Some(EndedBy::Collision),
+            StepOutcome::Moved(next) => {
+                self.pose = next;
+                self.positions.push(next.position);
+                self.yaws.push(next.yaw);
+                if let Some(cam) = self.camera {
+                    if self.frames.len() == HISTORY_FRAMES {
+                        self.frames.pop_front();
+                    }
+                    self.frames.push_back(Arc::new(cam.render(&next)));
+                }
+                if self.steps >= self.config.max_steps {
+                    self.ended_by = Some(EndedBy::MaxSteps);
+                }
+            }
+        }
+        debug_assert!(action != Primitive::Stop || self.ended_by == Some(EndedBy::Stop));
+        self.ended_by
+    }
+
+    /// Score the finished (or abandoned) episode.
+    pub fn record(&self) -> EpisodeRecord {
+        EpisodeRecord::score(
+            self.episode.id.clone(),
+            self.positions.clone(),
+            self.episode.goal,
+            self.episode.expert_length,
+            self.ended_by.unwrap_or(EndedBy::MaxSteps),
+            self.steps,
+            self.config.success_radius,
+        )
+    }
+}
+
+/// Run one episode with a policy.
+pub fn run_episode(
+    policy: &mut dyn Policy,
+    episode: &Episode,
+    kin: Kinematics<'_>,
+    camera: Option<&dyn Camera>,
+    config: EvalConfig,
+) -> Result<EpisodeRecord, PolicyError> {
+    policy.reset(episode)?;
+    let camera = if policy.needs_frames() { camera } else { None };
+    let mut runner = EpisodeRunner::new(episode, kin, camera, config);
+    while runner.ended_by().is_none() {
+        let frames = runner.frames();
+        let obs = Observation { episode, instruction: &episode.instruction, frames: &frames, step: runner.steps(), pose: runner.pose() };
+        let chunk = policy.act(&obs)?;
+        runner.apply(&chunk);
+    }
+    Ok(runner.record())
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum EvalError {
+    #[error("{path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("{path} line {line}: {source}")]
+    Parse { path: PathBuf, line: usize, source: serde_json::Error },
+    #[error("episode {episode}: no map named {map:?}")]
+    UnknownMap { episode: String, map: String },
+    #[error(transparent)]
+    Policy(#[from] PolicyError),
+}
+
+fn io(path: &Path) -> impl Fn(std::io::Error) -> EvalError + '_ {
+    move |source| EvalError::Io { path: path.to_path_buf(), source }
+}
+
+/// Read every record of an `episodes.jsonl` (a missing file is empty). A torn
+/// last line (a run killed mid-write) is ignored; any other bad line is an error.
+pub fn read_records(path: &Path) -> Result<Vec<EpisodeRecord>, EvalError> {
+    let file = match File::open(path) {
+        Ok(f) => f,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+        Err(e) => return Err(io(path)(e)),
+    };
+    let lines: Vec<String> = BufReader::new(file).lines().collect::<Result<_, _>>().map_err(io(path))?;
+    let mut out = Vec::new();
+    let n = lines.len();
+    for (k, line) in lines.iter().enumerate() {
+        if line.trim().is_empty() {
+            continue;
+        }
+        match serde_json::from_str::<EpisodeRecord>(line) {
+            Ok(r) => out.push(r),
+            Err(_) if k + 1 == n => break,
+            Err(source) => return Err(EvalError::Parse { path: path.to_path_buf(), line: k + 1, source }),
+        }
+    }
+    Ok(out)
+}
+
+/// Where and how to evaluate a split.
+pub struct EvalRun<'a> {
+    pub split: &'a str,
+    pub config: EvalConfig,
+    pub out_dir: Option<&'a Path>,
+    pub resume: bool,
+    /// Called after each episode with (done, total, record).
+    pub progress: Option<&'a (dyn Fn(usize, usize, &EpisodeRecord) + Sync)>,
+}
+
+/// Evaluate `episodes` with `policy`. `world(episode)` gives the kinematics and
+/// camera of the episode's map. Returns the summary over every recorded episode
+/// (with `--resume`, the earlier ones too).
+pub fn run_split<'w>(
+    run: &EvalRun<'_>,
+    policy: &mut dyn Policy,
+    episodes: &[Episode],
+    world: &dyn Fn(&Episode) -> Option<(Kinematics<'w>, Option<&'w dyn Camera>)>,
+) -> Result<Summary, EvalError> {
+    let mut records: Vec<EpisodeRecord> = Vec::new();
+    let mut writer: Option<(PathBuf, File)> = None;
+    if let Some(dir) = run.out_dir {
+        std::fs::create_dir_all(dir).map_err(io(dir))?;
+        let path = dir.join("episodes.jsonl");
+        if run.resume {
+            records = read_records(&path)?;
+            // Rewrite without a torn tail, so appends start on a clean line.
+            let mut f = File::create(&path).map_err(io(&path))?;
+            for r in &records {
+                let line = serde_json::to_string(r).map_err(|e| EvalError::Parse { path: path.clone(), line: 0, source: e })?;
+                writeln!(f, "{line}").map_err(io(&path))?;
+            }
+            f.sync_data().map_err(io(&path))?;
+        } else {
+            File::create(&path).map_err(io(&path))?;
+        }
+        let f = OpenOptions::new().append(true).open(&path).map_err(io(&path))?;
+        writer = Some((path, f));
+    }
+    let done: HashSet<String> = records.iter().map(|r| r.id.clone()).collect();
+    let total = episodes.len();
+    for episode in episodes {
+        if done.contains(&episode.id) {
+            continue;
+        }
+        let (kin, camera) =
+            world(episode).ok_or_else(|| EvalError::UnknownMap { episode: episode.id.clone(), map: episode.map.clone() })?;
+        let record = run_episode(policy, episode, kin, camera, run.config)?;
+        if let Some((path, f)) = writer.as_mut() {
+            let line = serde_json::to_string(&record).map_err(|e| EvalError::Parse { path: path.clone(), line: 0, source: e })?;
+            writeln!(f, "{line}").map_err(io(path))?;
+            f.flush().map_err(io(path))?;
+            f.sync_data().map_err(io(path))?;
+        }
+        records.push(record);
+        if let Some(p) = run.progress {
+            if let Some(last) = records.last() {
+                p(records.len(), total, last);
+            }
+        }
+        if let Some(dir) = run.out_dir {
+            write_summary(dir, run.split, policy.name(), run.config.success_radius)?;
+        }
+    }
+    match run.out_dir {
+        Some(dir) => write_summary(dir, run.split, policy.name(), run.config.success_radius),
+        None => Ok(Summary::from_records(run.split, policy.name(), run.config.success_radius, &records)),
+    }
+}
+
+/// Recompute `DIR/summary.json` from `DIR/episodes.jsonl`.
+pub fn write_summary(dir: &Path, split: &str, policy: &str, success_radius: f64) -> Result<Summary, EvalError> {
+    let records = read_records(&dir.join("episodes.jsonl"))?;
+    let summary = Summary::from_records(split, policy, success_radius, &records);
+    let path = dir.join("summary.json");
+    let text = serde_json::to_string_pretty(&summary).map_err(|e| EvalError::Parse { path: path.clone(), line: 0, source: e })?;
+    let tmp = dir.join("summary.json.tmp");
+    std::fs::write(&tmp, text).map_err(io(&tmp))?;
+    std::fs::rename(&tmp, &path).map_err(io(&path))?;
+    Ok(summary)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::episodes::Split;
+    use crate::policy::{ExpertPolicy, RandomPolicy};
+    use crate::uav::testworld::Boxes;
+
+    fn episode(actions: Vec<Primitive>, goal: [f64; 3]) -> Episode {
+        Episode {
+            id: "easy-0000".into(),
+            split: Split::Easy,
+            map: "test".into(),
+            intersection: 0,
+            start: Pose::new([0.0, 0.0, 10.0], 0.0),
+            goal,
+            instruction: "Fly east and stop.".into(),
+            expert_length: 18.0,
+            expert_actions: actions,
+        }
+    }
+
+    struct Scripted(Vec<ActionChunk>, usize);
+    impl Policy for Scripted {
+        fn name(&self) -> &str {
+            "scripted"
+        }
+        fn reset(&mut self, _: &Episode) -> Result<(), PolicyError> {
+            self.1 = 0;
+            Ok(())
+        }
+        fn act(&mut self, _: &Observation<'_>) -> Result<ActionChunk, PolicyError> {
+            self.1 += 1;
+            Ok(self.0[(self.1 - 1).min(self.0.len() - 1)].clone())
+        }
+    }
+
+    #[test]
+    fn expert_replay_succeeds_with_spl_one() {
+        let world = Boxes(vec![]);
+        let kin = Kinematics::new(&world, 1.0);
+        let ep = episode(vec![Primitive::Forward9m, Primitive::Forward9m, Primitive::Stop], [18.0, 0.0, 10.0]);
+        let r = run_episode(&mut ExpertPolicy::default(), &ep, kin, None, EvalConfig::default()).unwrap();
+        assert!(r.success);
+        assert_eq!(r.spl, 1.0);
+        assert_eq!(r.steps, 3);
+        assert_eq!(r.ended_by, EndedBy::Stop);
+        assert_eq!(r.positions.len(), 3);
+    }
+
+    #[test]
+    fn a_collision_ends_the_episode_at_the_last_safe_position() {
+        let world = Boxes(vec![[14.0, -20.0, 16.0, 20.0, 50.0]]);
+        let kin = Kinematics::new(&world, 1.0);
+        let ep = episode(vec![Primitive::Stop], [30.0, 0.0, 10.0]);
+        let mut p = Scripted(vec![ActionChunk::Primitives(vec![Primitive::Forward9m])], 0);
+        let r = run_episode(&mut p, &ep, kin, None, EvalConfig::default()).unwrap();
+        assert_eq!(r.ended_by, EndedBy::Collision);
+        assert_eq!(r.steps, 2);
+        assert_eq!(r.positions.last(), Some(&[9.0, 0.0, 10.0]));
+        assert!(!r.success);
+    }
+
+    #[test]
+    fn only_the_first_action_is_executed_and_invalid_vectors_end() {
+        let world = Boxes(vec![]);
+        let kin = Kinematics::new(&world, 1.0);
+        let ep = episode(vec![Primitive::Stop], [3.0, 0.0, 10.0]);
+        let fwd = Primitive::Forward3m.centred_vector();
+        let left = Primitive::TurnLeft30.vector();
+        let mut p = Scripted(vec![ActionChunk::Vectors(vec![fwd, left, left, left]), ActionChunk::Vectors(vec![[0.0; 8]])], 0);
+        let r = run_episode(&mut p, &ep, kin, None, EvalConfig::default()).unwrap();
+        assert_eq!(r.positions, vec![[0.0, 0.0, 10.0], [3.0, 0.0, 10.0]]);
+        assert_eq!(r.ended_by, EndedBy::InvalidAction);
+        assert!(r.success, "an invalid vector executes Stop, here inside the radius");
+        let mut empty = Scripted(vec![ActionChunk::Primitives(vec![])], 0);
+        let r = run_episode(&mut empty, &ep, kin, None, EvalConfig::default()).unwrap();
+        assert_eq!((r.ended_by, r.steps), (EndedBy::InvalidAction, 1));
+    }
+
+    #[test]
+    fn the_step_cap_ends_the_episode() {
+        let world = Boxes(vec![]);
+        let kin = Kinematics::new(&world, 1.0);
+        let ep = episode(vec![Primitive::Stop], [300.0, 0.0, 10.0]);
+        let mut p = Scripted(vec![ActionChunk::Primitives(vec![Primitive::TurnLeft30])], 0);
+        let r = run_episode(&mut p, &ep, kin, None, EvalConfig { max_steps: 7, ..EvalConfig::default() }).unwrap();
+        assert_eq!((r.ended_by, r.steps), (EndedBy::MaxSteps, 7));
+    }
+
+    #[test]
+    fn random_is_reproducible_per_episode() {
+        let world = Boxes(vec![]);
+        let kin = Kinematics::new(&world, 1.0);
+        let ep = episode(vec![Primitive::Stop], [300.0, 0.0, 10.0]);
+        let a = run_episode(&mut RandomPolicy::new(5), &ep, kin, None, EvalConfig::default()).unwrap();
+        let b = run_episode(&mut RandomPolicy::new(5), &ep, kin, None, EvalConfig::default()).unwrap();
+        assert_eq!(a, b);
+    }
+
+    #[test]
+    fn files_are_written_and_resume_skips_recorded_episodes() {
+        let dir = tempfile::tempdir().unwrap();
+        let world = Boxes(vec![]);
+        let kin = Kinematics::new(&world, 1.0);
+        let mut eps = Vec::new();
+        for k in 0..4 {
+            let mut e = episode(vec![Primitive::Forward9m, Primitive::Forward9m, Primitive::Stop], [18.0, 0.0, 10.0]);
+            e.id = format!("easy-{k:04}");
+            eps.push(e);
+        }
+        let lookup = |_: &Episode| Some((kin, None));
+        let run = EvalRun { split: "easy", config: EvalConfig::default(), out_dir: Some(dir.path()), resume: false, progress: None };
+        let full = run_split(&run, &mut ExpertPolicy::default(), &eps, &lookup).unwrap();
+        assert_eq!(full.episodes, 4);
+        assert_eq!(full.sr, 1.0);
+        // Simulate a run killed after two episodes and a torn third line.
+        let path = dir.path().join("episodes.jsonl");
+        let text = std::fs::read_to_string(&path).unwrap();
+        let lines: Vec<&str> = text.lines().collect();
+        std::fs::write(&path, format!("{}\n{}\n{}", lines[0], lines[1], &lines[2][..10])).unwrap();
+        let resumed = EvalRun { resume: true, ..run };
+        let again = run_split(&resumed, &mut ExpertPolicy::default(), &eps, &lookup).unwrap();
+        assert_eq!(again, full);
+        assert_eq!(read_records(&path).unwrap().len(), 4);
+        let on_disk: Summary = serde_json::from_str(&std::fs::read_to_string(dir.path().join("summary.json")).unwrap()).unwrap();
+        assert_eq!(on_disk, full);
+    }
+}

@@ -1,0 +1,212 @@
+//! The benchmark: maps, the intersection partition, and the three splits.
+//!
+//! Partition (fixed, independent of `--seed`): 63 intersections on the training
+//! maps serve `train` and `easy`; 14 intersections on the held-out map serve
+//! `hard` and never appear in `train`. Intersections are the junction nodes of
+//! each map's extracted street graph; the partition draws them with a fixed seed,
+//! spread round-robin over the training maps.
+//!
+//! Episodes: candidate `i` of a split starts at the split's intersection
+//! `i mod n` (so every intersection is used evenly) and draws the rest from its
+//! own stream (see [`crate::episodes::sample_candidate`]); the split is the first
+//! accepted candidates in index order. Candidates are sampled in parallel batches
+//! and the result does not depend on the thread count. `easy` is drawn first;
+//! `train` rejects any candidate whose start and goal both lie within 3 m of an
+//! `easy` episode's, so the two are disjoint for every seed.
+
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::city::CityMap;
+use crate::episodes::{sample_candidate, Episode, MapContext, SamplingParams, Split};
+use crate::expert::ExpertParams;
+
+/// The seed of the canonical benchmark.
+pub const CANONICAL_SEED: u64 = 0;
+/// Paper numbers.
+pub const TRAIN_INTERSECTIONS: usize = 63;
+pub const HARD_INTERSECTIONS: usize = 14;
+pub const TRAIN_EPISODES: usize = 4200;
+pub const TEST_EPISODES: usize = 100;
+/// Seed of the intersection partition (never changes with `--seed`).
+const PARTITION_SEED: u64 = 0x5EED_0063_0014;
+/// Train episodes closer than this (start and goal) to an easy one are rejected.
+const DISJOINT_RADIUS: f64 = 3.0;
+
+/// A benchmark intersection.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Intersection {
+    /// Global id, stable for the canonical maps.
+    pub id: usize,
+    pub map: String,
+    /// Index into [`Benchmark::contexts`].
+    pub map_index: usize,
+    /// Node in that map's street graph.
+    pub node: usize,
+    pub position: [f64; 2],
+    pub branches: usize,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum SplitError {
+    #[error("map {map}: only {found} usable intersections, the benchmark needs {needed}")]
+    NotEnoughIntersections { map: String, found: usize, needed: usize },
+    #[error("no map named {0:?} among the benchmark maps")]
+    UnknownMap(String),
+    #[error("split {split}: only {got} of {wanted} episodes after {tried} candidates (filters too strict for these maps?)")]
+    CouldNotFill { split: Split, wanted: usize, got: usize, tried: usize },
+}
+
+/// Maps with their derived data, and the intersection partition.
+pub struct Benchmark {
+    pub contexts: Vec<MapContext>,
+    pub intersections: Vec<Intersection>,
+    /// Ids (into `intersections`) serving `train` and `easy`.
+    pub train_intersections: Vec<usize>,
+    /// Ids serving `hard`.
+    pub hard_intersections: Vec<usize>,
+    pub sampling: SamplingParams,
+    pub expert: ExpertParams,
+}
+
+impl Benchmark {
+    /// The canonical benchmark on the generator's canonical maps.
+    pub fn canonical() -> Result<Self, SplitError> {
+        let maps = crate::citygen::benchmark_maps();
+        Self::from_maps(maps, crate::citygen::HARD_MAP_NAME, TRAIN_INTERSECTIONS, HARD_INTERSECTIONS)
+    }
+
+    /// Build from any maps: `hard_map` is held out; the others are training maps.
+    pub fn from_maps(maps: Vec<CityMap>, hard_map: &str, n_train: usize, n_hard: usize) -> Result<Self, SplitError> {
+        let sampling = SamplingParams::default();
+        if !maps.iter().any(|m| m.name == hard_map) {
+            return Err(SplitError::UnknownMap(hard_map.to_string()));
+        }
+        let contexts: Vec<MapContext> = maps.into_par_iter().map(|m| MapContext::new(m, &sampling)).collect();
+        let mut intersections = Vec::new();
+        let mut per_map: Vec<Vec<usize>> = Vec::new();
+        for (mi, ctx) in contexts.iter().enumerate() {
+            let mut ids = Vec::new();
+            for n in ctx.graph.junctions() {
+                let node = &ctx.graph.nodes[n];
+                let p = [node.position[0], node.position[1], sampling.altitude[1]];
+                // Usable: free at flight altitude with room to spare.
+                if ctx.index.segment_collides(p, p, 3.0) {
+                    continue;
+                }
+                ids.push(intersections.len());
+                intersections.push(Intersection {
+                    id: intersections.len(),
+                    map: ctx.map.name.clone(),
+                    map_index: mi,
+                    node: n,
+                    position: node.position,
+                    branches: node.degree(),
+                });
+            }
+            per_map.push(ids);
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(PARTITION_SEED);
+        for ids in &mut per_map {
+            ids.shuffle(&mut rng);
+        }
+        let hard_index = contexts.iter().position(|c| c.map.name == hard_map).ok_or_else(|| SplitError::UnknownMap(hard_map.into()))?;
+        let hard_pool = &per_map[hard_index];
+        if hard_pool.len() < n_hard {
+            return Err(SplitError::NotEnoughIntersections { map: hard_map.into(), found: hard_pool.len(), needed: n_hard });
+        }
+        let hard_intersections: Vec<usize> = hard_pool[..n_hard].to_vec();
+        // Round-robin over the training maps.
+        let train_pools: Vec<&Vec<usize>> = (0..contexts.len()).filter(|&i| i != hard_index).map(|i| &per_map[i]).collect();
+        let available: usize = train_pools.iter().map(|p| p.len()).sum();
+        if available < n_train {
+            let names: Vec<&str> = contexts.iter().filter(|c| c.map.name != hard_map).map(|c| c.map.name.as_str()).collect();
+            return Err(SplitError::NotEnoughIntersections { map: names.join("+"), found: available, needed: n_train });
+        }
+        let mut train_intersections = Vec::with_capacity(n_train);
+        let mut round = 0;
+        while train_intersections.len() < n_train {
+            for pool in &train_pools {
+                if train_intersections.len() < n_train && round < pool.len() {
+                    train_intersections.push(pool[round]);
+                }
+            }
+            round += 1;
+        }
+        Ok(Benchmark { contexts, intersections, train_intersections, hard_intersections, sampling, expert: ExpertParams::default() })
+    }
+
+    /// The intersections a split draws from.
+    pub fn split_intersections(&self, split: Split) -> &[usize] {
+        match split {
+            Split::Train | Split::Easy => &self.train_intersections,
+            Split::Hard => &self.hard_intersections,
+        }
+    }
+
+    /// The context of a map by name.
+    pub fn context(&self, map: &str) -> Option<&MapContext> {
+        self.contexts.iter().find(|c| c.map.name == map)
+    }
+
+    /// Default episode count of a split.
+    pub fn default_count(split: Split) -> usize {
+        match split {
+            Split::Train => TRAIN_EPISODES,
+            Split::Easy | Split::Hard => TEST_EPISODES,
+        }
+    }
+
+    /// Generate `count` episodes of `split` with `seed`.
+    pub fn generate(&self, split: Split, seed: u64, count: usize) -> Result<Vec<Episode>, SplitError> {
+        let exclude = if split == Split::Train { self.generate(Split::Easy, seed, TEST_EPISODES)? } else { Vec::new() };
+        self.generate_excluding(split, seed, count, &exclude)
+    }
+
+    fn generate_excluding(&self, split: Split, seed: u64, count: usize, exclude: &[Episode]) -> Result<Vec<Episode>, SplitError> {
+        let pool = self.split_intersections(split);
+        let max_candidates = count.saturating_mul(20).max(200);
+        let batch = 64usize;
+        let mut out: Vec<Episode> = Vec::with_capacity(count);
+        let mut next = 0usize;
+        while out.len() < count && next < max_candidates {
+            let range = next..(next + batch).min(max_candidates);
+            next = range.end;
+            let found: Vec<Option<Episode>> = range
+                .into_par_iter()
+                .map(|i| {
+                    let inter = &self.intersections[pool[i % pool.len()]];
+                    let ctx = &self.contexts[inter.map_index];
+                    sample_candidate(ctx, split, seed, i as u64, inter.id, inter.node, &self.sampling, &self.expert)
+                        .map(|(e, _)| e)
+                        .filter(|e| !exclude.iter().any(|x| too_close(x, e)))
+                })
+                .collect();
+            for e in found.into_iter().flatten() {
+                if out.len() < count {
+                    out.push(e);
+                }
+            }
+        }
+        if out.len() < count {
+            return Err(SplitError::CouldNotFill { split, wanted: count, got: out.len(), tried: next });
+        }
+        for (k, e) in out.iter_mut().enumerate() {
+            e.id = format!("{}-{:04}", split.name(), k);
+        }
+        Ok(out)
+    }
+}
+
+fn too_close(a: &Episode, b: &Episode) -> bool {
+    let d = |p: [f64; 3], q: [f64; 3]| ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)).sqrt();
+    a.map == b.map && d(a.start.position, b.start.position) < DISJOINT_RADIUS && d(a.goal, b.goal) < DISJOINT_RADIUS
+}
+
+/// True if the two episode sets share an episode (start and goal within 3 m on one map).
+pub fn overlapping(a: &[Episode], b: &[Episode]) -> bool {
+    a.iter().any(|x| b.iter().any(|y| too_close(x, y)))
+}
