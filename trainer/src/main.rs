@@ -1,5 +1,153 @@
-//! `trainer` entry point. Not yet implemented: see issue 5.
-fn main() {
-    eprintln!("trainer: not yet implemented (issue 5)");
-    std::process::exit(2);
+//! `trainer`: fits the tokenizer, the frame VAE and WorldFly on a
+//! `sim-client datagen` dataset and writes a model directory.
+use std::path::PathBuf;
+
+use anyhow::Context;
+use clap::Parser;
+use worldfly_model::transformer::Variant;
+use worldfly_trainer::pipeline::{self, PresetDefaults, RunConfig};
+
+/// Train WorldFly (or its baselines) on a sim-client dataset.
+///
+/// Stages, each skipped when its output exists in the work directory:
+/// (a) tokenizer, (b) frame VAE (prints reconstruction PSNR), (c) latent
+/// cache, (d) flow-matching training with AdamW (warm-up + cosine, global-norm
+/// clipping) and checkpoints. The model directory (config.json,
+/// model.safetensors, vae.safetensors, tokenizer.json, training_log.jsonl,
+/// loss_curve.png, validation.json) appears only when complete.
+///
+/// Devices: `--device cpu` (default) or `--device cuda:N`; CUDA needs a build
+/// with `cargo build --release -p worldfly-trainer --features cuda` (nvcc and
+/// the CUDA libraries at build time).
+#[derive(Debug, Parser)]
+#[command(name = "trainer", version, about, long_about)]
+struct Args {
+    /// Training dataset directory (`sim-client datagen --split train --out DIR`).
+    #[arg(long, env = "WORLDFLY_DATA")]
+    data: PathBuf,
+    /// Model preset: tiny (tests), small (bundled default, CPU-sized), paper.
+    #[arg(long, default_value = "small", value_parser = ["tiny", "small", "paper"])]
+    preset: String,
+    /// worldfly (full), no-coupling (the paper's "w/o DB"), action-only (Pi-0-UAV-like).
+    #[arg(long, default_value = "worldfly", value_parser = ["worldfly", "no-coupling", "action-only"])]
+    variant: String,
+    /// Model directory to write (must not exist yet; written atomically at the end).
+    #[arg(long)]
+    out: PathBuf,
+    /// Stage outputs, latent caches, checkpoints and the log [default: <out>.work].
+    #[arg(long)]
+    work_dir: Option<PathBuf>,
+    /// Optimisation steps [preset: tiny 40, small 6000, paper 40000].
+    #[arg(long)]
+    steps: Option<u64>,
+    /// Samples per step [preset: tiny 8, small 16, paper 128].
+    #[arg(long)]
+    batch_size: Option<usize>,
+    /// Peak learning rate [preset: tiny 3e-3, small 5e-4, paper 3e-5].
+    #[arg(long)]
+    lr: Option<f64>,
+    /// Linear warm-up steps [preset: tiny 4, small 200, paper 1000].
+    #[arg(long)]
+    warmup_steps: Option<u64>,
+    /// Floor of the cosine decay, as a fraction of the peak lr.
+    #[arg(long, default_value_t = 0.1)]
+    min_lr_ratio: f64,
+    /// AdamW decoupled weight decay (matrices only).
+    #[arg(long, default_value_t = 0.01)]
+    weight_decay: f64,
+    /// Global gradient-norm clip (0 disables).
+    #[arg(long, default_value_t = 1.0)]
+    clip_norm: f64,
+    /// Seed of everything random (init, shuffling, noise, VAE, validation).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Continue stage (d) from the newest checkpoint in the work directory.
+    #[arg(long)]
+    resume: bool,
+    /// cpu or cuda:N (cuda needs the `cuda` feature).
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    /// Checkpoint every N steps (and at the end) [preset: tiny 10, small 250, paper 1000].
+    #[arg(long)]
+    checkpoint_every: Option<u64>,
+    /// Checkpoints kept.
+    #[arg(long, default_value_t = 2)]
+    keep_checkpoints: usize,
+    /// Log (JSONL + progress bar) every N steps [preset: tiny 1, small 10, paper 50].
+    #[arg(long)]
+    log_every: Option<u64>,
+    /// VAE fitting steps [preset: tiny 30, small 1500].
+    #[arg(long)]
+    vae_steps: Option<u64>,
+    /// VAE batch size [preset: tiny 8, small 16].
+    #[arg(long)]
+    vae_batch_size: Option<usize>,
+    /// VAE learning rate [preset: tiny 2e-3, small 1e-3].
+    #[arg(long)]
+    vae_lr: Option<f64>,
+    /// TEST-EASY dataset for the validation report (`sim-client datagen --split easy`).
+    #[arg(long)]
+    val_easy: Option<PathBuf>,
+    /// TEST-HARD dataset for the validation report.
+    #[arg(long)]
+    val_hard: Option<PathBuf>,
+    /// Samples evaluated per validation set.
+    #[arg(long, default_value_t = 128)]
+    val_samples: usize,
+    /// Euler steps used when sampling plans for validation.
+    #[arg(long, default_value_t = 10)]
+    val_denoise_steps: usize,
+    /// Fraction of training episodes held out for the held-out flow loss.
+    #[arg(long, default_value_t = 0.05)]
+    holdout_fraction: f64,
+    /// Hide the progress bars.
+    #[arg(long)]
+    no_progress: bool,
+    /// Testing aid: stop abruptly after this many updates (no checkpoint, no
+    /// model directory), as a kill -9 would.
+    #[arg(long, hide = true)]
+    halt_after_step: Option<u64>,
+}
+
+fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
+        .with_writer(std::io::stderr)
+        .init();
+    let a = Args::parse();
+    let d = PresetDefaults::for_preset(&a.preset)?;
+    let variant: Variant = a.variant.parse()?;
+    let rc = RunConfig {
+        work_dir: a.work_dir.clone().unwrap_or_else(|| pipeline::default_work_dir(&a.out)),
+        data: a.data,
+        preset: a.preset,
+        variant,
+        out: a.out,
+        steps: a.steps.unwrap_or(d.steps),
+        batch_size: a.batch_size.unwrap_or(d.batch_size),
+        lr: a.lr.unwrap_or(d.lr),
+        warmup_steps: a.warmup_steps.unwrap_or(d.warmup_steps),
+        min_lr_ratio: a.min_lr_ratio,
+        weight_decay: a.weight_decay,
+        clip_norm: a.clip_norm,
+        seed: a.seed,
+        resume: a.resume,
+        checkpoint_every: a.checkpoint_every.unwrap_or(d.checkpoint_every),
+        keep_checkpoints: a.keep_checkpoints,
+        log_every: a.log_every.unwrap_or(d.log_every),
+        vae_steps: a.vae_steps.unwrap_or(d.vae_steps),
+        vae_batch_size: a.vae_batch_size.unwrap_or(d.vae_batch_size),
+        vae_lr: a.vae_lr.unwrap_or(d.vae_lr),
+        val_easy: a.val_easy,
+        val_hard: a.val_hard,
+        val_samples: a.val_samples,
+        val_denoise_steps: a.val_denoise_steps,
+        holdout_fraction: a.holdout_fraction,
+        halt_after_step: a.halt_after_step,
+        progress: !a.no_progress,
+    };
+    let device = pipeline::parse_device(&a.device)?;
+    let summary = pipeline::run(&rc, &device).context("training failed")?;
+    println!("{}", serde_json::to_string_pretty(&summary)?);
+    Ok(())
 }

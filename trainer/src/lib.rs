@@ -1,0 +1,22 @@
+//! `worldfly-trainer`: fits the tokenizer, the frame VAE and the WorldFly
+//! policy on datasets written by `sim-client datagen`, and writes model
+//! directories the server loads (issue 5).
+//!
+//! * [`data`]: dataset index, the paper's samples, deterministic batches.
+//! * [`cache`]: the latent cache (stage c).
+//! * [`optim`]: AdamW with exportable state, global-norm clipping, schedule.
+//! * [`checkpoint`]: atomic checkpoints with SHA-256 manifests.
+//! * [`atomic`]: crash-safe file and directory writes.
+//! * [`report`]: JSONL log and loss-curve PNG.
+//! * [`pipeline`]: the stages, the training loop, validation, the model directory.
+
+pub mod atomic;
+pub mod cache;
+pub mod checkpoint;
+pub mod data;
+pub mod error;
+pub mod optim;
+pub mod pipeline;
+pub mod report;
+
+pub use error::{Result, TrainerError};

@@ -1,0 +1,743 @@
+//! The four stages of a training run and the final model directory.
+//!
+//! ```text
+//! <work>/tokenizer.json            (a) tokenizer trained on the instructions
+//! <work>/vae/                      (b) vae.safetensors (tensors `vae.*`), report.json
+//! <work>/latents/<set>/            (c) latent cache per dataset (train, val-easy, val-hard)
+//! <work>/checkpoints/step-N/       (d) checkpoints (manifest + SHA-256)
+//! <work>/training_log.jsonl        (d) one JSON line per logged step
+//! <out>/                           the model directory, written once complete
+//! ```
+//!
+//! Every stage is skipped when its output exists (and is current: the latent
+//! cache checks the VAE hash), so rerunning the same command after a crash
+//! redoes only the unfinished work; `--resume` continues stage (d) from its
+//! newest checkpoint.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::{VarBuilder, VarMap};
+use serde::{Deserialize, Serialize};
+use worldfly_model::checkpoint as mckpt;
+use worldfly_model::codec::{psnr, ssim, ConvVae, FrameCodec, CONV_VAE_PREFIX};
+use worldfly_model::config::{CodecConfig, WorldFlyConfig};
+use worldfly_model::flow::{decode_actions, euler_sample, flow_matching_loss, invalid_rate, FlowNoise, FlowTargets};
+use worldfly_model::text::{pad_batch, InstructionTokenizer, T5TextEncoder};
+use worldfly_model::transformer::{DualBranchTransformer, Exec, Variant};
+use worldfly_proto::action::Primitive;
+
+use crate::atomic;
+use crate::cache::{self, LatentStore};
+use crate::checkpoint;
+use crate::data::{frames_to_tensor, load_frame, rng_for, BatchSampler, DataCursor, Dataset, SampleRef, Stream};
+use crate::error::{Result, TrainerError};
+use crate::optim::{clip_grad_norm, AdamW, AdamWConfig, LrSchedule};
+use crate::report::{self, LogEntry};
+
+/// Per-preset defaults of the trainer (what `--preset` sets when a flag is not given).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PresetDefaults {
+    pub steps: u64,
+    pub batch_size: usize,
+    pub lr: f64,
+    pub warmup_steps: u64,
+    pub checkpoint_every: u64,
+    pub log_every: u64,
+    pub vae_steps: u64,
+    pub vae_batch_size: usize,
+    pub vae_lr: f64,
+}
+
+impl PresetDefaults {
+    /// `tiny`: seconds, for tests. `small`: sized for the 2-core CPU (about
+    /// two hours for the whole run). `paper`: the paper's appendix (40,000
+    /// steps, global batch 128, lr 3e-5).
+    pub fn for_preset(preset: &str) -> Result<Self> {
+        match preset {
+            "tiny" => Ok(Self { steps: 40, batch_size: 8, lr: 3e-3, warmup_steps: 4, checkpoint_every: 10, log_every: 1, vae_steps: 30, vae_batch_size: 8, vae_lr: 2e-3 }),
+            "small" => Ok(Self { steps: 6000, batch_size: 16, lr: 5e-4, warmup_steps: 200, checkpoint_every: 250, log_every: 10, vae_steps: 1500, vae_batch_size: 16, vae_lr: 1e-3 }),
+            "paper" => Ok(Self { steps: 40_000, batch_size: 128, lr: 3e-5, warmup_steps: 1000, checkpoint_every: 1000, log_every: 50, vae_steps: 0, vae_batch_size: 32, vae_lr: 1e-4 }),
+            other => Err(TrainerError::config("preset", format!("unknown preset {other:?} (tiny, small, paper)"))),
+        }
+    }
+}
+
+/// Everything a run needs (the CLI fills it from flags and preset defaults).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct RunConfig {
+    pub data: PathBuf,
+    pub preset: String,
+    pub variant: Variant,
+    pub out: PathBuf,
+    pub work_dir: PathBuf,
+    pub steps: u64,
+    pub batch_size: usize,
+    pub lr: f64,
+    pub warmup_steps: u64,
+    pub min_lr_ratio: f64,
+    pub weight_decay: f64,
+    pub clip_norm: f64,
+    pub seed: u64,
+    pub resume: bool,
+    pub checkpoint_every: u64,
+    pub keep_checkpoints: usize,
+    pub log_every: u64,
+    pub vae_steps: u64,
+    pub vae_batch_size: usize,
+    pub vae_lr: f64,
+    pub val_easy: Option<PathBuf>,
+    pub val_hard: Option<PathBuf>,
+    /// Samples per validation set.
+    pub val_samples: usize,
+    /// Euler steps when sampling for validation.
+    pub val_denoise_steps: usize,
+    /// Fraction of training episodes held out for the held-out flow loss.
+    pub holdout_fraction: f64,
+    /// Test hook simulating `kill -9`: stop right after this many updates,
+    /// with no checkpoint and no model directory.
+    pub halt_after_step: Option<u64>,
+    pub progress: bool,
+}
+
+/// `state.json` of a checkpoint: with the weights and moments, everything
+/// needed to continue exactly.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainState {
+    /// Updates done.
+    pub step: u64,
+    /// AdamW's bias-correction count (equals `step`).
+    pub optimizer_step: u64,
+    pub schedule: LrSchedule,
+    pub adamw: AdamWConfig,
+    pub clip_norm: f64,
+    pub batch_size: usize,
+    pub preset: String,
+    pub variant: Variant,
+    /// The run seed; the RNG of step k is re-derived as
+    /// `ChaCha8(seed ^ purpose, stream = k)` (see `data::rng_for`), so no
+    /// running generator state has to be stored.
+    pub seed: u64,
+    pub rng: String,
+    pub data_cursor: DataCursor,
+    pub dataset_fingerprint: String,
+}
+
+/// What a finished (or halted) run reports.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct RunSummary {
+    /// Updates done when the process stopped.
+    pub step: u64,
+    /// True when stopped by `halt_after_step`.
+    pub halted: bool,
+    pub model_dir: Option<PathBuf>,
+    pub first_loss: Option<f64>,
+    pub last_loss: Option<f64>,
+    pub samples_per_s: Option<f64>,
+    pub validation: Option<serde_json::Value>,
+}
+
+/// The work directory used when none is given: `<out>.work` beside the model dir.
+pub fn default_work_dir(out: &Path) -> PathBuf {
+    let name = out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "model".into());
+    out.with_file_name(format!("{name}.work"))
+}
+
+/// Parses `cpu`, `cuda` or `cuda:N`.
+pub fn parse_device(s: &str) -> Result<Device> {
+    if s == "cpu" {
+        return Ok(Device::Cpu);
+    }
+    let ordinal = match s.strip_prefix("cuda") {
+        Some("") => 0,
+        Some(rest) => rest
+            .strip_prefix(':')
+            .and_then(|n| n.parse::<usize>().ok())
+            .ok_or_else(|| TrainerError::config("device", format!("expected cpu or cuda:N, got {s:?}")))?,
+        None => return Err(TrainerError::config("device", format!("expected cpu or cuda:N, got {s:?}"))),
+    };
+    if cfg!(feature = "cuda") {
+        Ok(Device::new_cuda(ordinal)?)
+    } else {
+        Err(TrainerError::config("device", format!("{s}: this trainer was built without CUDA; rebuild with `--features cuda`")))
+    }
+}
+
+fn named_vars(varmap: &VarMap) -> Result<Vec<(String, Var)>> {
+    let data = varmap.data().lock().map_err(|_| TrainerError::Run("VarMap lock poisoned".into()))?;
+    let mut v: Vec<(String, Var)> = data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+    v.sort_by(|a, b| a.0.cmp(&b.0));
+    Ok(v)
+}
+
+fn load_into_varmap(varmap: &VarMap, path: &Path, device: &Device) -> Result<()> {
+    let tensors = candle_core::safetensors::load(path, device)
+        .map_err(|e| TrainerError::corrupt(path, format!("unreadable safetensors: {e}")))?;
+    for (name, var) in named_vars(varmap)? {
+        let t = tensors.get(&name).ok_or_else(|| TrainerError::corrupt(path, format!("no tensor {name}")))?;
+        if t.dims() != var.dims() {
+            return Err(TrainerError::corrupt(path, format!("tensor {name} has shape {:?}, the model needs {:?}", t.dims(), var.dims())));
+        }
+        var.set(&t.to_dtype(var.dtype())?)?;
+    }
+    Ok(())
+}
+
+/// The trainable policy: the text encoder and the denoiser over one VarMap
+/// (tensor names `text.*`, `transformer.*`, as `worldfly_model::checkpoint`).
+pub struct Policy {
+    pub varmap: VarMap,
+    pub text: T5TextEncoder,
+    pub denoiser: DualBranchTransformer,
+}
+
+impl Policy {
+    /// Fresh weights. Candle's initialisers draw from an unseeded generator,
+    /// so the trainer overwrites every variable with a draw from the run seed
+    /// (same init distribution scale as built) to make runs reproducible.
+    pub fn new(cfg: &WorldFlyConfig, device: &Device, seed: u64) -> Result<Self> {
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
+        let text = T5TextEncoder::new(&cfg.text, vb.pp(mckpt::TEXT_PREFIX))?;
+        let denoiser = DualBranchTransformer::new(&cfg.dual_branch(), vb.pp(mckpt::TRANSFORMER_PREFIX))?;
+        reseed_vars(&varmap, seed)?;
+        Ok(Self { varmap, text, denoiser })
+    }
+}
+
+/// Redraws every variable from `seed`: a variable with spread keeps its
+/// empirical std (normal init with that std); constant ones (norm gains,
+/// zero biases) are kept. Deterministic given names and shapes.
+fn reseed_vars(varmap: &VarMap, seed: u64) -> Result<()> {
+    use rand::Rng;
+    for (i, (_, var)) in named_vars(varmap)?.into_iter().enumerate() {
+        let t = var.as_tensor().to_dtype(DType::F32)?.flatten_all()?;
+        let vals = t.to_vec1::<f32>()?;
+        let n = vals.len() as f64;
+        let mean = vals.iter().map(|&x| f64::from(x)).sum::<f64>() / n.max(1.0);
+        let var_ = vals.iter().map(|&x| (f64::from(x) - mean).powi(2)).sum::<f64>() / n.max(1.0);
+        if vals.len() < 2 || var_ <= 1e-20 {
+            continue;
+        }
+        let std = var_.sqrt() as f32;
+        let mut rng = rng_for(seed, Stream::Vae, 1_000_000 + i as u64);
+        let fresh: Vec<f32> = (0..vals.len()).map(|_| mean as f32 + std * rng.sample::<f32, _>(rand_distr_normal())).collect();
+        var.set(&Tensor::from_vec(fresh, var.dims(), var.device())?.to_dtype(var.dtype())?)?;
+    }
+    Ok(())
+}
+
+fn rand_distr_normal() -> impl rand::distr::Distribution<f32> {
+    // Box-Muller over two uniforms, so no extra dependency is needed.
+    struct N;
+    impl rand::distr::Distribution<f32> for N {
+        fn sample<R: rand::Rng + ?Sized>(&self, rng: &mut R) -> f32 {
+            let u1: f32 = 1.0 - rng.random::<f32>();
+            let u2: f32 = rng.random::<f32>();
+            (-2.0 * u1.ln()).sqrt() * (2.0 * std::f32::consts::PI * u2).cos()
+        }
+    }
+    N
+}
+
+/// Tokenised instructions of every episode.
+fn tokenize(ds: &Dataset, tok: &InstructionTokenizer, max_tokens: usize) -> Result<Vec<worldfly_model::text::TokenizedInstruction>> {
+    ds.episodes.iter().map(|e| Ok(tok.encode(&e.instruction, max_tokens)?)).collect()
+}
+
+/// A dataset ready for training or evaluation.
+struct Prepared {
+    ds: Dataset,
+    latents: LatentStore,
+    tokens: Vec<worldfly_model::text::TokenizedInstruction>,
+}
+
+/// One batch on the device.
+struct Batch {
+    ids: Tensor,
+    mask: Tensor,
+    targets: FlowTargets,
+    chunks: Vec<Vec<Primitive>>,
+    future_frames: Vec<Vec<usize>>,
+}
+
+fn make_batch(p: &Prepared, samples: &[SampleRef], cfg: &WorldFlyConfig, tok: &InstructionTokenizer, device: &Device) -> Result<Batch> {
+    let mut hist = Vec::with_capacity(samples.len());
+    let mut fut = Vec::with_capacity(samples.len());
+    let mut chunks = Vec::with_capacity(samples.len());
+    let mut toks = Vec::with_capacity(samples.len());
+    for s in samples {
+        let parts = p.ds.parts(*s, cfg.history_length, cfg.chunk_length)?;
+        hist.push(parts.history);
+        fut.push(parts.future);
+        chunks.push(parts.actions);
+        toks.push(p.tokens[s.episode as usize].clone());
+    }
+    let (ids, mask) = pad_batch(&toks, tok.pad_id(), device)?;
+    let history = p.latents.gather(&hist, device)?;
+    let future = if cfg.variant.has_world_branch() { Some(p.latents.gather(&fut, device)?) } else { None };
+    let actions = cfg.action_normalizer.targets_tensor(&chunks, device)?;
+    Ok(Batch { ids, mask, targets: FlowTargets { history, future, actions }, chunks, future_frames: fut })
+}
+
+/// Scalars of one loss evaluation.
+struct StepLoss {
+    total: f64,
+    world: Option<f64>,
+    action: f64,
+}
+
+fn scalar(t: &Tensor) -> Result<f64> {
+    Ok(f64::from(t.to_dtype(DType::F32)?.to_scalar::<f32>()?))
+}
+
+/// Builds the model config of this run.
+pub fn model_config(preset: &str, variant: Variant) -> Result<WorldFlyConfig> {
+    let cfg = WorldFlyConfig::preset(preset)?.with_variant(variant);
+    cfg.validate()?;
+    Ok(cfg)
+}
+
+/// Runs every stage. See the module docs.
+pub fn run(rc: &RunConfig, device: &Device) -> Result<RunSummary> {
+    let cfg = model_config(&rc.preset, rc.variant)?;
+    let CodecConfig::ConvVae(vae_cfg) = cfg.codec.clone() else {
+        return Err(TrainerError::config(
+            "preset",
+            format!("preset {} uses the {} codec, which this trainer cannot fit yet (the LTX-Video VAE port is issue 9)", rc.preset, cfg.codec.name()),
+        ));
+    };
+    if rc.out.join(mckpt::CONFIG_FILE).is_file() {
+        tracing::info!(out = %rc.out.display(), "model directory already complete: nothing to do");
+        return Ok(RunSummary { step: rc.steps, halted: false, model_dir: Some(rc.out.clone()), first_loss: None, last_loss: None, samples_per_s: None, validation: None });
+    }
+    std::fs::create_dir_all(&rc.work_dir).map_err(|e| TrainerError::io(&rc.work_dir, e))?;
+    atomic::remove_stale_temporaries(&rc.work_dir)?;
+    let train_ds = Dataset::load(&rc.data)?;
+    tracing::info!(episodes = train_ds.episodes.len(), frames = train_ds.total_frames, "training data");
+
+    // (a) Tokenizer.
+    let tok_path = rc.work_dir.join(mckpt::TOKENIZER_FILE);
+    let tokenizer = if tok_path.is_file() {
+        InstructionTokenizer::from_file(&tok_path)?
+    } else {
+        eprintln!("[a] training the tokenizer on {} instructions", train_ds.episodes.len());
+        let t = InstructionTokenizer::train(&train_ds.instructions(), cfg.text.vocab_size, rc.seed)?;
+        t.save(&tok_path)?;
+        t
+    };
+    if tokenizer.vocab_size() > cfg.text.vocab_size {
+        return Err(TrainerError::artefact(&tok_path, format!("{} ids exceed the encoder's vocab_size {}", tokenizer.vocab_size(), cfg.text.vocab_size)));
+    }
+
+    // (b) VAE.
+    let vae_dir = rc.work_dir.join("vae");
+    if !vae_dir.join(mckpt::VAE_WEIGHTS).is_file() {
+        fit_vae(rc, &vae_cfg, &train_ds, &vae_dir, device)?;
+    }
+    let vae_file = vae_dir.join(mckpt::VAE_WEIGHTS);
+    let vae_sha = atomic::sha256_file(&vae_file)?;
+    let vae = ConvVae::load(vae_cfg.clone(), &[&vae_file], CONV_VAE_PREFIX, device)?;
+    let vae_report: serde_json::Value = atomic::read_json(&vae_dir.join("report.json")).unwrap_or(serde_json::Value::Null);
+
+    // (c) Latent caches.
+    let prepare = |ds: Dataset, name: &str| -> Result<Prepared> {
+        let dir = rc.work_dir.join("latents").join(name);
+        let bar = progress_bar(rc.progress, ds.total_frames as u64, &format!("[c] encoding {name} frames"));
+        let (latents, rebuilt) = cache::load_or_build(&dir, &ds, &vae, &vae_sha, device, 32, |done, _| bar.set_position(done as u64))?;
+        bar.finish_and_clear();
+        if rebuilt {
+            eprintln!("[c] cached {} latents of {name} in {}", latents.len(), dir.display());
+        }
+        let tokens = tokenize(&ds, &tokenizer, cfg.max_instruction_tokens)?;
+        Ok(Prepared { ds, latents, tokens })
+    };
+    let train = prepare(train_ds, "train")?;
+    let val_sets: Vec<(String, Prepared)> = [("test-easy", &rc.val_easy), ("test-hard", &rc.val_hard)]
+        .into_iter()
+        .filter_map(|(n, p)| p.as_ref().map(|p| (n, p)))
+        .map(|(n, p)| Ok((n.to_string(), prepare(Dataset::load(p)?, n)?)))
+        .collect::<Result<_>>()?;
+
+    // Held-out episodes (deterministic from the seed).
+    let (train_samples, holdout_samples) = split_holdout(&train, rc.holdout_fraction, rc.seed);
+
+    // (d) WorldFly training.
+    let summary = train_policy(rc, &cfg, &tokenizer, &train, &train_samples, device)?;
+    let Some((policy, log)) = summary.0 else {
+        return Ok(summary.1);
+    };
+    let mut out = summary.1;
+
+    // Validation and the model directory.
+    eprintln!("[v] validating");
+    let mut validation = serde_json::Map::new();
+    let mut sets: Vec<(String, &Prepared, Vec<SampleRef>)> = Vec::new();
+    if !holdout_samples.is_empty() {
+        sets.push(("train-holdout".into(), &train, holdout_samples));
+    }
+    for (name, p) in &val_sets {
+        sets.push((name.clone(), p, p.ds.samples()));
+    }
+    for (name, p, samples) in sets {
+        let picked = pick(&samples, rc.val_samples, rc.seed);
+        let v = validate(&policy, &cfg, &tokenizer, &vae, p, &picked, rc, device)?;
+        validation.insert(name, v);
+    }
+    let validation = serde_json::json!({
+        "preset": rc.preset,
+        "variant": rc.variant.as_str(),
+        "steps": out.step,
+        "val_denoise_steps": rc.val_denoise_steps,
+        "vae": vae_report,
+        "sets": validation,
+    });
+    let log_path = rc.work_dir.join("training_log.jsonl");
+    atomic::write_dir(&rc.out, |tmp| {
+        cfg.save(&tmp.join(mckpt::CONFIG_FILE))?;
+        mckpt::save_varmaps(&tmp.join(mckpt::MODEL_WEIGHTS), &[&policy.varmap])?;
+        std::fs::copy(&vae_file, tmp.join(mckpt::VAE_WEIGHTS)).map_err(|e| TrainerError::io(&vae_file, e))?;
+        tokenizer.save(&tmp.join(mckpt::TOKENIZER_FILE))?;
+        std::fs::copy(&log_path, tmp.join("training_log.jsonl")).map_err(|e| TrainerError::io(&log_path, e))?;
+        report::plot_loss_curve(&tmp.join("loss_curve.png"), &log, &format!("WorldFly {} ({}), seed {}", rc.preset, rc.variant, rc.seed))?;
+        atomic::write_json(&tmp.join("validation.json"), &validation)?;
+        let mut record = rc.clone();
+        record.progress = false;
+        atomic::write_json(&tmp.join("trainer.json"), &serde_json::json!({"run": record, "summary": {"steps": out.step, "first_loss": out.first_loss, "last_loss": out.last_loss, "samples_per_s": out.samples_per_s}}))
+    })?;
+    out.model_dir = Some(rc.out.clone());
+    out.validation = Some(validation);
+    Ok(out)
+}
+
+fn progress_bar(enabled: bool, len: u64, prefix: &str) -> indicatif::ProgressBar {
+    if !enabled {
+        return indicatif::ProgressBar::hidden();
+    }
+    let bar = indicatif::ProgressBar::new(len);
+    let style = indicatif::ProgressStyle::with_template("{prefix} [{elapsed_precise}] {wide_bar} {pos}/{len} (eta {eta}) {msg}")
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar());
+    bar.set_style(style);
+    bar.set_prefix(prefix.to_string());
+    bar
+}
+
+fn split_holdout(p: &Prepared, fraction: f64, seed: u64) -> (Vec<SampleRef>, Vec<SampleRef>) {
+    use rand::seq::SliceRandom;
+    let n = p.ds.episodes.len();
+    let k = if n >= 2 && fraction > 0.0 { ((n as f64 * fraction).round() as usize).clamp(1, n - 1) } else { 0 };
+    let mut order: Vec<usize> = (0..n).collect();
+    order.shuffle(&mut rng_for(seed, Stream::Holdout, 0));
+    let held: std::collections::HashSet<usize> = order.into_iter().take(k).collect();
+    p.ds.samples().into_iter().partition(|s| !held.contains(&(s.episode as usize)))
+}
+
+fn pick(samples: &[SampleRef], n: usize, seed: u64) -> Vec<SampleRef> {
+    use rand::seq::SliceRandom;
+    let mut v = samples.to_vec();
+    v.shuffle(&mut rng_for(seed, Stream::Validation, 0));
+    v.truncate(n.max(1));
+    v
+}
+
+/// Stage (b): fits the conv VAE on random frames, fits the latent
+/// statistics, measures reconstruction PSNR/SSIM on other frames, and writes
+/// `<work>/vae/` atomically.
+fn fit_vae(rc: &RunConfig, vae_cfg: &worldfly_model::codec::ConvVaeConfig, ds: &Dataset, dir: &Path, device: &Device) -> Result<()> {
+    use rand::Rng;
+    let [h, w] = vae_cfg.image_size;
+    let varmap = VarMap::new();
+    let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
+    let vae = ConvVae::new(vae_cfg.clone(), vb.pp(CONV_VAE_PREFIX))?;
+    reseed_vars(&varmap, rc.seed ^ 0x5641_4500)?;
+    let named: Vec<(String, Var)> = {
+        let trainable = vae.trainable_vars(&varmap)?;
+        named_vars(&varmap)?.into_iter().filter(|(_, v)| trainable.iter().any(|t| t.as_tensor().id() == v.as_tensor().id())).collect()
+    };
+    let vars: Vec<Var> = named.iter().map(|(_, v)| v.clone()).collect();
+    let mut opt = AdamW::new(named, AdamWConfig { weight_decay: 0.0, ..AdamWConfig::default() })?;
+    let schedule = LrSchedule { peak_lr: rc.vae_lr, warmup_steps: (rc.vae_steps / 20).max(1), total_steps: rc.vae_steps.max(1), min_lr_ratio: 0.1 };
+    // Frames: a deterministic pool held in memory as bytes; an eval split apart.
+    let n = ds.total_frames;
+    let pool_size = n.min(20_000);
+    let mut order: Vec<usize> = (0..n).collect();
+    {
+        use rand::seq::SliceRandom;
+        order.shuffle(&mut rng_for(rc.seed, Stream::Vae, 0));
+    }
+    let eval_n = (pool_size / 10).clamp(1, 256).min(n);
+    let (eval_idx, train_idx) = order[..pool_size].split_at(eval_n.min(pool_size.saturating_sub(1)).max(if pool_size > 1 { 1 } else { 0 }));
+    let train_idx = if train_idx.is_empty() { eval_idx } else { train_idx };
+    let frame_bytes = h * w * 3;
+    let load = |idx: &[usize]| -> Result<Vec<u8>> {
+        let mut b = Vec::with_capacity(idx.len() * frame_bytes);
+        for &i in idx {
+            let p = ds.frame_path(i).ok_or_else(|| TrainerError::dataset(&ds.root, format!("no frame {i}")))?;
+            b.extend(load_frame(p, h, w)?);
+        }
+        Ok(b)
+    };
+    eprintln!("[b] fitting the VAE on {} frames ({} steps)", train_idx.len(), rc.vae_steps);
+    let train_bytes = load(train_idx)?;
+    let eval_bytes = load(eval_idx)?;
+    let bar = progress_bar(rc.progress, rc.vae_steps, "[b] VAE");
+    let mut last = f64::NAN;
+    for step in 0..rc.vae_steps {
+        let mut rng = rng_for(rc.seed, Stream::Vae, step + 1);
+        let picks: Vec<usize> = (0..rc.vae_batch_size).map(|_| rng.random_range(0..train_idx.len())).collect();
+        let mut bytes = Vec::with_capacity(picks.len() * frame_bytes);
+        for &i in &picks {
+            bytes.extend_from_slice(&train_bytes[i * frame_bytes..(i + 1) * frame_bytes]);
+        }
+        let frames = frames_to_tensor(&bytes, picks.len(), h, w, device)?;
+        let noise = vae.sample_posterior_noise(picks.len(), &mut rng)?;
+        let loss = vae.training_loss(&frames, &noise)?;
+        let mut grads = loss.total.backward()?;
+        let norm = clip_grad_norm(&mut grads, &vars, 1.0)?;
+        last = scalar(&loss.total)?;
+        if !last.is_finite() || !norm.is_finite() {
+            return Err(TrainerError::Run(format!("VAE loss or gradient became non-finite at step {step}")));
+        }
+        opt.step(&grads, schedule.lr(step))?;
+        bar.set_position(step + 1);
+        bar.set_message(format!("loss {last:.5}"));
+    }
+    bar.finish_and_clear();
+    // Latent statistics over the training pool, in batches.
+    let batches: Vec<Tensor> = train_bytes
+        .chunks(64 * frame_bytes)
+        .map(|c| frames_to_tensor(c, c.len() / frame_bytes, h, w, device))
+        .collect::<Result<_>>()?;
+    let stats = vae.fit_latent_stats(batches.iter())?;
+    vae.set_latent_stats(&stats, &varmap)?;
+    let eval = frames_to_tensor(&eval_bytes, eval_idx.len(), h, w, device)?;
+    let recon = vae.decode(&vae.encode(&eval)?)?;
+    let (p, s) = (psnr(&recon, &eval)?, ssim(&recon, &eval)?);
+    eprintln!("[b] VAE reconstruction on {} held-out frames: PSNR {p:.2} dB, SSIM {s:.3}", eval_idx.len());
+    let report = serde_json::json!({
+        "steps": rc.vae_steps, "batch_size": rc.vae_batch_size, "lr": rc.vae_lr,
+        "train_frames": train_idx.len(), "eval_frames": eval_idx.len(),
+        "final_loss": last, "reconstruction_psnr_db": p, "reconstruction_ssim": s,
+        "latent_stats": stats,
+    });
+    atomic::write_dir(dir, |tmp| {
+        mckpt::save_varmaps(&tmp.join(mckpt::VAE_WEIGHTS), &[&varmap])?;
+        atomic::write_json(&tmp.join("report.json"), &report)
+    })
+}
+
+/// Stage (d). Returns the trained policy and its log, or `None` when halted.
+#[allow(clippy::type_complexity)]
+fn train_policy(
+    rc: &RunConfig,
+    cfg: &WorldFlyConfig,
+    tok: &InstructionTokenizer,
+    train: &Prepared,
+    samples: &[SampleRef],
+    device: &Device,
+) -> Result<(Option<(Policy, Vec<LogEntry>)>, RunSummary)> {
+    let schedule = LrSchedule { peak_lr: rc.lr, warmup_steps: rc.warmup_steps, total_steps: rc.steps, min_lr_ratio: rc.min_lr_ratio };
+    schedule.validate()?;
+    let adamw = AdamWConfig { weight_decay: rc.weight_decay, ..AdamWConfig::default() };
+    let policy = Policy::new(cfg, device, rc.seed)?;
+    let vars = named_vars(&policy.varmap)?;
+    let var_list: Vec<Var> = vars.iter().map(|(_, v)| v.clone()).collect();
+    let mut opt = AdamW::new(vars, adamw)?;
+    let mut sampler = BatchSampler::new(samples.len(), rc.batch_size, rc.seed)?;
+    let ckpt_root = rc.work_dir.join("checkpoints");
+    let log_path = rc.work_dir.join("training_log.jsonl");
+
+    let mut start = 0u64;
+    let existing = checkpoint::latest(&ckpt_root)?;
+    if rc.resume {
+        if let Some((_, dir)) = &existing {
+            checkpoint::verify(dir)?;
+            let state: TrainState = atomic::read_json(&dir.join("state.json"))?;
+            let expect = |field: &'static str, ok: bool, detail: String| if ok { Ok(()) } else { Err(TrainerError::config(field, format!("the checkpoint in {} was made with {detail}; resume with the same settings", dir.display()))) };
+            expect("batch_size", state.batch_size == rc.batch_size, format!("--batch-size {}", state.batch_size))?;
+            expect("steps/lr/warmup", state.schedule == schedule, format!("schedule {:?}", state.schedule))?;
+            expect("seed", state.seed == rc.seed, format!("--seed {}", state.seed))?;
+            expect("variant", state.variant == rc.variant && state.preset == rc.preset, format!("--preset {} --variant {}", state.preset, state.variant))?;
+            expect("data", state.dataset_fingerprint == train.ds.fingerprint, "another dataset".into())?;
+            load_into_varmap(&policy.varmap, &dir.join("model.safetensors"), device)?;
+            let moments = candle_core::safetensors::load(dir.join("optimizer.safetensors"), device)
+                .map_err(|e| TrainerError::corrupt(dir, format!("unreadable optimizer.safetensors: {e}")))?;
+            opt.load_state(&moments, state.optimizer_step)?;
+            start = state.step;
+            eprintln!("[d] resuming from {} (step {start} of {})", dir.display(), rc.steps);
+        } else {
+            eprintln!("[d] --resume: no checkpoint yet, starting from step 0");
+        }
+    } else if existing.is_some() {
+        return Err(TrainerError::Run(format!(
+            "{} already holds checkpoints; pass --resume to continue, or delete it to start over",
+            ckpt_root.display()
+        )));
+    }
+    let mut log = if start > 0 { report::truncate_log(&log_path, start)? } else {
+        if log_path.exists() {
+            std::fs::remove_file(&log_path).map_err(|e| TrainerError::io(&log_path, e))?;
+        }
+        Vec::new()
+    };
+
+    let save = |step: u64, policy: &Policy, opt: &AdamW, sampler: &BatchSampler| -> Result<PathBuf> {
+        let state = TrainState {
+            step,
+            optimizer_step: opt.step_count(),
+            schedule,
+            adamw,
+            clip_norm: rc.clip_norm,
+            batch_size: rc.batch_size,
+            preset: rc.preset.clone(),
+            variant: rc.variant,
+            seed: rc.seed,
+            rng: "per step k: ChaCha8Rng::seed_from_u64(seed ^ purpose * 0x9E3779B97F4A7C15), set_stream(k); nothing else is carried".into(),
+            data_cursor: sampler.cursor(step),
+            dataset_fingerprint: train.ds.fingerprint.clone(),
+        };
+        checkpoint::write(&ckpt_root, step, rc.keep_checkpoints, |d| {
+            mckpt::save_varmaps(&d.join("model.safetensors"), &[&policy.varmap])?;
+            let moments: HashMap<String, Tensor> = opt.state_tensors();
+            mckpt::save_tensors(&d.join("optimizer.safetensors"), &moments)?;
+            atomic::write_json(&d.join("state.json"), &state)
+        })
+    };
+
+    let bar = progress_bar(rc.progress, rc.steps, "[d] train");
+    bar.set_position(start);
+    let t0 = Instant::now();
+    let mut window_t = Instant::now();
+    let mut window_samples = 0usize;
+    let mut ema: Option<f64> = None;
+    let mut last_rate = None;
+    let first_loss = log.first().map(|e| e.loss);
+    let mut first_loss = first_loss;
+    for step in start..rc.steps {
+        let _span = tracing::debug_span!("train_step", step).entered();
+        let lr = schedule.lr(step);
+        let picks: Vec<SampleRef> = sampler.batch(step).into_iter().map(|i| samples[i]).collect();
+        let batch = make_batch(train, &picks, cfg, tok, device)?;
+        let text_out = policy.text.forward(&batch.ids, &batch.mask)?;
+        let text_ctx = policy.denoiser.prepare_text(&text_out, &batch.mask)?;
+        let mut rng = rng_for(rc.seed, Stream::Noise, step);
+        let noise = FlowNoise::sample(&batch.targets, &mut rng)?;
+        let loss = flow_matching_loss(&policy.denoiser, &text_ctx, &batch.targets, &noise, cfg.lambda_action)?;
+        let mut grads = loss.total.backward()?;
+        let grad_norm = clip_grad_norm(&mut grads, &var_list, rc.clip_norm)?;
+        let l = StepLoss {
+            total: scalar(&loss.total)?,
+            world: loss.world.as_ref().map(scalar).transpose()?,
+            action: scalar(&loss.action)?,
+        };
+        if !l.total.is_finite() || !grad_norm.is_finite() {
+            return Err(TrainerError::Run(format!("loss {} / gradient norm {grad_norm} is not finite at step {step}; lower --lr", l.total)));
+        }
+        opt.step(&grads, lr)?;
+        let done = step + 1;
+        window_samples += picks.len();
+        first_loss.get_or_insert(l.total);
+        ema = Some(ema.map_or(l.total, |e| 0.95 * e + 0.05 * l.total));
+        if done % rc.log_every.max(1) == 0 || done == rc.steps {
+            let rate = window_samples as f64 / window_t.elapsed().as_secs_f64().max(1e-9);
+            last_rate = Some(rate);
+            let entry = LogEntry { step: done, loss: l.total, loss_world: l.world, loss_action: l.action, lr, grad_norm, samples_per_s: rate, elapsed_s: t0.elapsed().as_secs_f64() };
+            report::append_log(&log_path, &entry)?;
+            log.push(entry);
+            window_t = Instant::now();
+            window_samples = 0;
+            bar.set_message(format!("loss {:.4} (ema {:.4}) lr {lr:.2e} {rate:.1} samples/s", l.total, ema.unwrap_or(l.total)));
+        }
+        bar.set_position(done);
+        if rc.halt_after_step == Some(done) {
+            bar.abandon();
+            return Ok((None, RunSummary { step: done, halted: true, model_dir: None, first_loss, last_loss: Some(l.total), samples_per_s: last_rate, validation: None }));
+        }
+        if done % rc.checkpoint_every.max(1) == 0 || done == rc.steps {
+            save(done, &policy, &opt, &sampler)?;
+        }
+    }
+    bar.finish_and_clear();
+    let last_loss = log.last().map(|e| e.loss);
+    eprintln!("[d] trained {} steps: loss {:?} -> {:?}", rc.steps, first_loss, last_loss);
+    let summary = RunSummary { step: rc.steps, halted: false, model_dir: None, first_loss, last_loss, samples_per_s: last_rate, validation: None };
+    Ok((Some((policy, log)), summary))
+}
+
+/// Held-out flow loss (fixed noise), action accuracy of sampled plans, the
+/// invalid-decode rate, and PSNR/SSIM of decoded imagined frames against the
+/// true future frames at the model resolution.
+#[allow(clippy::too_many_arguments)]
+fn validate(
+    policy: &Policy,
+    cfg: &WorldFlyConfig,
+    tok: &InstructionTokenizer,
+    vae: &ConvVae,
+    p: &Prepared,
+    samples: &[SampleRef],
+    rc: &RunConfig,
+    device: &Device,
+) -> Result<serde_json::Value> {
+    let (h, w) = (cfg.image_height, cfg.image_width);
+    let mut loss_sum = 0.0;
+    let mut batches = 0usize;
+    let (mut first_ok, mut chunk_ok, mut chunk_n, mut n) = (0usize, 0usize, 0usize, 0usize);
+    let (mut psnr_sum, mut ssim_sum, mut frames_n) = (0f64, 0f64, 0usize);
+    let mut invalid = 0f64;
+    for (bi, chunk) in samples.chunks(16).enumerate() {
+        let batch = make_batch(p, chunk, cfg, tok, device)?;
+        let text_out = policy.text.forward(&batch.ids, &batch.mask)?;
+        let text_ctx = policy.denoiser.prepare_text(&text_out, &batch.mask)?;
+        let mut rng = rng_for(rc.seed, Stream::Validation, 1 + bi as u64);
+        let noise = FlowNoise::sample(&batch.targets, &mut rng)?;
+        let loss = flow_matching_loss(&policy.denoiser, &text_ctx, &batch.targets, &noise, cfg.lambda_action)?;
+        loss_sum += scalar(&loss.total)?;
+        batches += 1;
+        let hist = policy.denoiser.prepare_history(&batch.targets.history)?;
+        let world_noise = batch.targets.future.as_ref().map(|f| worldfly_model::flow::seeded_normal(&mut rng, f.dims(), device)).transpose()?;
+        let action_noise = worldfly_model::flow::seeded_normal(&mut rng, batch.targets.actions.dims(), device)?;
+        let sample = euler_sample(&policy.denoiser, &hist, &text_ctx, world_noise, action_noise, rc.val_denoise_steps.max(1), Exec::Infer)?;
+        let plans = decode_actions(&sample.actions, &cfg.action_normalizer)?;
+        invalid += invalid_rate(&plans) * plans.len() as f64;
+        for (plan, truth) in plans.iter().zip(&batch.chunks) {
+            n += 1;
+            if plan.first().map(|a| a.decoded.primitive) == truth.first().copied() {
+                first_ok += 1;
+            }
+            for (a, t) in plan.iter().zip(truth) {
+                chunk_n += 1;
+                if a.decoded.primitive == *t {
+                    chunk_ok += 1;
+                }
+            }
+        }
+        if let Some(future) = &sample.future {
+            let (b, k, c, lh, lw) = future.dims5()?;
+            let decoded = vae.decode(&future.reshape((b * k, c, lh, lw))?)?;
+            let mut bytes = Vec::with_capacity(b * k * h * w * 3);
+            for row in &batch.future_frames {
+                for &f in row {
+                    let path = p.ds.frame_path(f).ok_or_else(|| TrainerError::dataset(&p.ds.root, format!("no frame {f}")))?;
+                    bytes.extend(load_frame(path, h, w)?);
+                }
+            }
+            let truth = frames_to_tensor(&bytes, b * k, h, w, device)?;
+            psnr_sum += f64::from(psnr(&decoded, &truth)?) * (b * k) as f64;
+            ssim_sum += f64::from(ssim(&decoded, &truth)?) * (b * k) as f64;
+            frames_n += b * k;
+        }
+    }
+    let ratio = |a: usize, b: usize| if b == 0 { serde_json::Value::Null } else { serde_json::json!(a as f64 / b as f64) };
+    Ok(serde_json::json!({
+        "samples": n,
+        "flow_loss": if batches > 0 { serde_json::json!(loss_sum / batches as f64) } else { serde_json::Value::Null },
+        "action_accuracy_first": ratio(first_ok, n),
+        "action_accuracy_chunk": ratio(chunk_ok, chunk_n),
+        "invalid_decode_rate": if n > 0 { serde_json::json!(invalid / n as f64) } else { serde_json::Value::Null },
+        "imagined_psnr_db": if frames_n > 0 { serde_json::json!(psnr_sum / frames_n as f64) } else { serde_json::Value::Null },
+        "imagined_ssim": if frames_n > 0 { serde_json::json!(ssim_sum / frames_n as f64) } else { serde_json::Value::Null },
+        "imagined_frames": frames_n,
+    }))
+}
