@@ -8,7 +8,9 @@ use std::collections::HashMap;
 use std::path::PathBuf;
 
 use candle_core::{DType, Device, Tensor};
-use worldfly_model::text::{load_t5_dir, pad_batch, t5::relative_position_bucket, TokenizedInstruction};
+use worldfly_model::text::{
+    load_t5_dir, pad_batch, t5::relative_position_bucket, TokenizedInstruction,
+};
 
 const TOLERANCE: f32 = 1e-4;
 
@@ -86,11 +88,16 @@ fn unpadded_outputs_match_transformers() {
     let exp = expected();
     let mut worst = 0f32;
     for i in 0..sentences().len() {
-        let ids = exp[&format!("single_{i}_ids")].to_dtype(DType::U32).unwrap();
+        let ids = exp[&format!("single_{i}_ids")]
+            .to_dtype(DType::U32)
+            .unwrap();
         let mask = Tensor::ones(ids.dims(), DType::F32, &Device::Cpu).unwrap();
         let out = enc.forward(&ids, &mask).unwrap();
         let err = max_abs_diff(&out, &exp[&format!("single_{i}_out")]);
-        println!("sentence {i} (len {}): max abs error {err:e}", ids.dim(1).unwrap());
+        println!(
+            "sentence {i} (len {}): max abs error {err:e}",
+            ids.dim(1).unwrap()
+        );
         worst = worst.max(err);
     }
     println!("unpadded: max abs error {worst:e}");
@@ -103,13 +110,19 @@ fn padded_batch_matches_transformers_at_real_positions() {
     let exp = expected();
     // Build the batch with our own tokenizer and pad_batch: it must reproduce the
     // fixture's ids and mask exactly.
-    let batch: Vec<TokenizedInstruction> =
-        sentences().iter().map(|s| tok.encode(s, 250).unwrap()).collect();
+    let batch: Vec<TokenizedInstruction> = sentences()
+        .iter()
+        .map(|s| tok.encode(s, 250).unwrap())
+        .collect();
     let (ids, mask) = pad_batch(&batch, tok.pad_id(), &Device::Cpu).unwrap();
     assert_eq!(ids_of(&ids), ids_of(&exp["batch_ids"]));
     assert_eq!(
         mask.to_vec2::<f32>().unwrap(),
-        exp["batch_mask"].to_dtype(DType::F32).unwrap().to_vec2::<f32>().unwrap()
+        exp["batch_mask"]
+            .to_dtype(DType::F32)
+            .unwrap()
+            .to_vec2::<f32>()
+            .unwrap()
     );
     let out = enc.forward(&ids, &mask).unwrap();
     let want = &exp["batch_out"];

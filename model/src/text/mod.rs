@@ -25,7 +25,10 @@ pub enum TextError {
     #[error("{field} is empty")]
     EmptyInput { field: &'static str },
     #[error("invalid {field}: {message}")]
-    InvalidArgument { field: &'static str, message: String },
+    InvalidArgument {
+        field: &'static str,
+        message: String,
+    },
     #[error("tokenizer {source_name} has no special token {token:?}")]
     MissingSpecialToken {
         token: &'static str,
@@ -51,7 +54,9 @@ pub enum TextError {
     },
     #[error("checkpoint {path}: {message}")]
     Checkpoint { path: PathBuf, message: String },
-    #[error("tokenizer has {tokenizer} ids but the encoder's vocab_size is {encoder} (from {path})")]
+    #[error(
+        "tokenizer has {tokenizer} ids but the encoder's vocab_size is {encoder} (from {path})"
+    )]
     VocabMismatch {
         tokenizer: usize,
         encoder: usize,
@@ -91,10 +96,11 @@ pub fn checkpoint_files(dir: &Path) -> Result<Vec<PathBuf>, TextError> {
         path: index.clone(),
         source,
     })?;
-    let json: serde_json::Value = serde_json::from_slice(&bytes).map_err(|source| TextError::Config {
-        path: index.clone(),
-        source,
-    })?;
+    let json: serde_json::Value =
+        serde_json::from_slice(&bytes).map_err(|source| TextError::Config {
+            path: index.clone(),
+            source,
+        })?;
     let map = json
         .get("weight_map")
         .and_then(|m| m.as_object())
@@ -147,12 +153,13 @@ pub fn load_t5_dir_with_dtype(
     let files = checkpoint_files(dir)?;
     // SAFETY: the files are memory-mapped read-only; as everywhere with mmap, they must
     // not be truncated or rewritten while the model is alive.
-    let vb = unsafe { VarBuilder::from_mmaped_safetensors(&files, dtype, device) }.map_err(|e| {
-        TextError::Checkpoint {
-            path: dir.to_path_buf(),
-            message: e.to_string(),
-        }
-    })?;
+    let vb =
+        unsafe { VarBuilder::from_mmaped_safetensors(&files, dtype, device) }.map_err(|e| {
+            TextError::Checkpoint {
+                path: dir.to_path_buf(),
+                message: e.to_string(),
+            }
+        })?;
     let encoder = T5TextEncoder::new(&cfg, vb).map_err(|e| TextError::Checkpoint {
         path: dir.to_path_buf(),
         message: e.to_string(),

@@ -275,8 +275,15 @@ impl Module for T5LayerNorm {
 
 #[derive(Debug, Clone)]
 enum FeedForward {
-    Plain { wi: Linear, wo: Linear },
-    Gated { wi_0: Linear, wi_1: Linear, wo: Linear },
+    Plain {
+        wi: Linear,
+        wo: Linear,
+    },
+    Gated {
+        wi_0: Linear,
+        wi_1: Linear,
+        wo: Linear,
+    },
 }
 
 #[derive(Debug, Clone)]
@@ -304,7 +311,8 @@ impl T5LayerFF {
                 wo: Linear::new(cfg.d_ff, cfg.d_model, wo_std, dense.pp("wo"))?,
             }
         };
-        let layer_norm = T5LayerNorm::new(cfg.d_model, cfg.layer_norm_epsilon, vb.pp("layer_norm"))?;
+        let layer_norm =
+            T5LayerNorm::new(cfg.d_model, cfg.layer_norm_epsilon, vb.pp("layer_norm"))?;
         Ok(Self {
             ffn,
             act: cfg.feed_forward_proj,
@@ -331,7 +339,11 @@ impl T5LayerFF {
 /// The log branch is evaluated in f32 in transformers' order
 /// (`log(n / max_exact) / log(max_distance / max_exact) * (num_buckets - max_exact)`,
 /// then truncation), so the bucket agrees even where the value is nearly an integer.
-pub fn relative_position_bucket(relative_position: i64, num_buckets: usize, max_distance: usize) -> u32 {
+pub fn relative_position_bucket(
+    relative_position: i64,
+    num_buckets: usize,
+    max_distance: usize,
+) -> u32 {
     let half = (num_buckets / 2) as i64;
     let mut bucket = if relative_position > 0 { half } else { 0 };
     let n = relative_position.abs();
@@ -401,8 +413,9 @@ impl T5Attention {
         };
         let buckets: Vec<u32> = (0..len as i64)
             .flat_map(|q| {
-                (0..len as i64)
-                    .map(move |k| relative_position_bucket(k - q, self.num_buckets, self.max_distance))
+                (0..len as i64).map(move |k| {
+                    relative_position_bucket(k - q, self.num_buckets, self.max_distance)
+                })
             })
             .collect();
         let buckets = Tensor::from_vec(buckets, len * len, table.device())?;
@@ -426,12 +439,15 @@ impl T5Attention {
         let q = heads(self.q.forward(xs)?)?;
         let k = heads(self.k.forward(xs)?)?;
         let v = heads(self.v.forward(xs)?)?;
-        let scores = q.matmul(&k.t()?)?.broadcast_add(&bias.to_dtype(q.dtype())?)?;
+        let scores = q
+            .matmul(&k.t()?)?
+            .broadcast_add(&bias.to_dtype(q.dtype())?)?;
         let weights = candle_nn::ops::softmax(&scores, D::Minus1)?;
-        let out = weights
-            .matmul(&v)?
-            .transpose(1, 2)?
-            .reshape((b, l, self.num_heads * self.d_kv))?;
+        let out =
+            weights
+                .matmul(&v)?
+                .transpose(1, 2)?
+                .reshape((b, l, self.num_heads * self.d_kv))?;
         self.o.forward(&out)
     }
 }
@@ -480,7 +496,9 @@ impl T5TextEncoder {
     /// when a checkpoint stores only that name of the tied pair.
     pub fn new(cfg: &T5Config, vb: VarBuilder) -> Result<Self> {
         if cfg.num_layers == 0 || cfg.num_heads == 0 || cfg.d_model == 0 || cfg.d_kv == 0 {
-            candle_core::bail!("T5Config: num_layers, num_heads, d_model and d_kv must be positive");
+            candle_core::bail!(
+                "T5Config: num_layers, num_heads, d_model and d_kv must be positive"
+            );
         }
         if cfg.relative_attention_num_buckets < 4 {
             candle_core::bail!("T5Config: relative_attention_num_buckets must be at least 4");
@@ -505,8 +523,11 @@ impl T5TextEncoder {
         let blocks = (0..cfg.num_layers)
             .map(|i| T5Block::new(i, cfg, enc.pp("block").pp(i.to_string())))
             .collect::<Result<Vec<_>>>()?;
-        let final_layer_norm =
-            T5LayerNorm::new(cfg.d_model, cfg.layer_norm_epsilon, enc.pp("final_layer_norm"))?;
+        let final_layer_norm = T5LayerNorm::new(
+            cfg.d_model,
+            cfg.layer_norm_epsilon,
+            enc.pp("final_layer_norm"),
+        )?;
         Ok(Self {
             embed_tokens,
             blocks,
@@ -540,9 +561,13 @@ impl T5TextEncoder {
             );
         }
         if l == 0 {
-            candle_core::bail!("input_ids has zero length: an encoded instruction has at least its EOS");
+            candle_core::bail!(
+                "input_ids has zero length: an encoded instruction has at least its EOS"
+            );
         }
-        let mut xs = self.embed_tokens.forward(&input_ids.to_dtype(DType::U32)?)?;
+        let mut xs = self
+            .embed_tokens
+            .forward(&input_ids.to_dtype(DType::U32)?)?;
         // (1 - mask) * f32::MIN, shaped [B, 1, 1, L], as transformers'
         // `get_extended_attention_mask`.
         let mask_bias = ((attention_mask.to_dtype(DType::F32)?.affine(-1.0, 1.0)?)

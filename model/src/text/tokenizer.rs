@@ -89,7 +89,9 @@ impl InstructionTokenizer {
     /// EOS is kept as the last id (the encoder was trained with an EOS at the end).
     pub fn encode(&self, text: &str, max_tokens: usize) -> Result<TokenizedInstruction, TextError> {
         if text.trim().is_empty() {
-            return Err(TextError::EmptyInput { field: "instruction" });
+            return Err(TextError::EmptyInput {
+                field: "instruction",
+            });
         }
         if max_tokens < 2 {
             return Err(TextError::InvalidArgument {
@@ -103,7 +105,9 @@ impl InstructionTokenizer {
             .map_err(|e| TextError::Encode(e.to_string()))?;
         let mut ids = encoding.get_ids().to_vec();
         if ids.is_empty() {
-            return Err(TextError::EmptyInput { field: "instruction" });
+            return Err(TextError::EmptyInput {
+                field: "instruction",
+            });
         }
         let original_len = ids.len() + 1;
         let truncated = original_len > max_tokens;
@@ -142,10 +146,13 @@ impl InstructionTokenizer {
     /// Writes `tokenizer.json` atomically: a temporary file in the same directory,
     /// flushed to disk, then renamed, so a reader never sees half a file.
     pub fn save(&self, path: &Path) -> Result<(), TextError> {
-        let json = self.inner.to_string(true).map_err(|e| TextError::Tokenizer {
-            path: path.to_path_buf(),
-            message: e.to_string(),
-        })?;
+        let json = self
+            .inner
+            .to_string(true)
+            .map_err(|e| TextError::Tokenizer {
+                path: path.to_path_buf(),
+                message: e.to_string(),
+            })?;
         let file_name = path
             .file_name()
             .ok_or_else(|| TextError::InvalidArgument {
@@ -194,7 +201,8 @@ impl InstructionTokenizer {
         }
         let train_err = |e: tokenizers::Error| TextError::Train(e.to_string());
         let mut tok = Tokenizer::new(Unigram::default());
-        let collapse = Replace::new(ReplacePattern::Regex(" {2,}".into()), " ").map_err(train_err)?;
+        let collapse =
+            Replace::new(ReplacePattern::Regex(" {2,}".into()), " ").map_err(train_err)?;
         tok.with_normalizer(Some(Sequence::new(vec![
             NFKC.into(),
             collapse.into(),
@@ -220,7 +228,8 @@ impl InstructionTokenizer {
             .map_err(|e| TextError::Train(e.to_string()))?;
         let mut trainer = TrainerWrapper::UnigramTrainer(trainer);
         let ordered = seeded_order(corpus, seed);
-        tok.train(&mut trainer, ordered.into_iter()).map_err(train_err)?;
+        tok.train(&mut trainer, ordered.into_iter())
+            .map_err(train_err)?;
         canonicalise_unigram(&mut tok)?;
         let template = TemplateProcessing::builder()
             .try_single(format!("$A {EOS_TOKEN}"))
@@ -263,7 +272,9 @@ fn seeded_order(corpus: &[String], seed: u64) -> Vec<String> {
 /// by (score rounded to 1e-6, piece): removes the hash-order dependence of ties.
 fn canonicalise_unigram(tok: &mut Tokenizer) -> Result<(), TextError> {
     let tokenizers::models::ModelWrapper::Unigram(model) = tok.get_model() else {
-        return Err(TextError::Train("trainer did not produce a Unigram model".into()));
+        return Err(TextError::Train(
+            "trainer did not produce a Unigram model".into(),
+        ));
     };
     let specials = [PAD_TOKEN, EOS_TOKEN, UNK_TOKEN];
     let mut pieces: Vec<(String, f64)> = model
