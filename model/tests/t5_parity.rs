@@ -139,3 +139,65 @@ fn padded_batch_matches_transformers_at_real_positions() {
     println!("batched with padding: max abs error {worst:e}");
     assert!(worst <= TOLERANCE, "max abs error {worst} > {TOLERANCE}");
 }
+
+#[test]
+fn encode_instructions_matches_transformers_batch() {
+    let (enc, _, tok) = load_t5_dir(&fixture_dir(), &Device::Cpu).unwrap();
+    let exp = expected();
+    let texts = sentences();
+    let refs: Vec<&str> = texts.iter().map(String::as_str).collect();
+    let encoded = worldfly_model::text::encode_instructions(&enc, &tok, &refs, 250).unwrap();
+    assert_eq!(encoded.hidden.dims(), exp["batch_out"].dims());
+    let m = encoded.mask.unsqueeze(2).unwrap();
+    let got = encoded.hidden.broadcast_mul(&m).unwrap();
+    let want = exp["batch_out"].broadcast_mul(&m).unwrap();
+    assert!(max_abs_diff(&got, &want) <= TOLERANCE);
+    // A truncated instruction still ends with the EOS and is reported.
+    let short = worldfly_model::text::encode_instructions(&enc, &tok, &refs[1..2], 8).unwrap();
+    assert!(short.tokenized[0].truncated);
+    assert_eq!(short.hidden.dims(), &[1, 8, 32]);
+    assert_eq!(*short.tokenized[0].ids.last().unwrap(), tok.eos_id());
+}
+
+#[test]
+fn loading_errors_name_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let err = load_t5_dir(dir.path(), &Device::Cpu)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("config.json"), "{err}");
+
+    // config and tokenizer present, weights missing.
+    for f in ["config.json", "tokenizer.json"] {
+        std::fs::copy(fixture_dir().join(f), dir.path().join(f)).unwrap();
+    }
+    let err = load_t5_dir(dir.path(), &Device::Cpu)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("model.safetensors"), "{err}");
+
+    // An encoder vocabulary smaller than the tokenizer's is refused.
+    let mut cfg: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("config.json")).unwrap())
+            .unwrap();
+    cfg["vocab_size"] = serde_json::json!(16);
+    std::fs::write(dir.path().join("config.json"), cfg.to_string()).unwrap();
+    let err = load_t5_dir(dir.path(), &Device::Cpu)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("vocab_size is 16"), "{err}");
+
+    // A weight of the wrong shape is a checkpoint error, not a panic.
+    cfg["vocab_size"] = serde_json::json!(128);
+    cfg["d_model"] = serde_json::json!(48);
+    std::fs::write(dir.path().join("config.json"), cfg.to_string()).unwrap();
+    std::fs::copy(
+        fixture_dir().join("model.safetensors"),
+        dir.path().join("model.safetensors"),
+    )
+    .unwrap();
+    let err = load_t5_dir(dir.path(), &Device::Cpu)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("checkpoint"), "{err}");
+}

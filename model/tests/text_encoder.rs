@@ -206,3 +206,26 @@ fn preset_parameter_counts_match_built_models() {
     let xxl = T5Config::v1_1_xxl().num_parameters();
     assert!((4_700_000_000..4_800_000_000).contains(&xxl), "{xxl}");
 }
+
+#[test]
+fn dropout_applies_only_in_training_and_keeps_gradients() {
+    let cfg = T5Config {
+        dropout_rate: 0.2,
+        ..T5Config::tiny()
+    };
+    let (varmap, enc) = build(&cfg);
+    let dev = Device::Cpu;
+    let ids = Tensor::new(&[[5u32, 17, 9, 1]], &dev).unwrap();
+    let mask = Tensor::ones((1, 4), DType::F32, &dev).unwrap();
+    let eval = enc.forward(&ids, &mask).unwrap();
+    let eval_t = enc.forward_t(&ids, &mask, false).unwrap();
+    assert_eq!(max_abs_diff(&eval, &eval_t), 0.0);
+    let train = enc.forward_t(&ids, &mask, true).unwrap();
+    assert!(max_abs_diff(&eval, &train) > 1e-3, "dropout had no effect");
+    let grads = train.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+    for var in varmap.all_vars() {
+        let g = grads.get(&var).expect("gradient through dropout");
+        let g = g.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert!(g.iter().all(|x| x.is_finite()));
+    }
+}

@@ -83,6 +83,12 @@ fn training_is_deterministic_for_a_corpus_and_seed() {
     reversed.reverse();
     let c = InstructionTokenizer::train(&reversed, 150, 3).unwrap();
     let ja = a.inner().to_string(false).unwrap();
+    // Printed so that runs in separate processes (different hash seeds) can be compared.
+    use sha2::Digest;
+    println!(
+        "trained tokenizer sha256 {}",
+        hex::encode(sha2::Sha256::digest(ja.as_bytes()))
+    );
     assert_eq!(ja, b.inner().to_string(false).unwrap());
     assert_eq!(
         ja,

@@ -66,6 +66,50 @@ pub enum TextError {
     Candle(#[from] candle_core::Error),
 }
 
+/// A batch of instructions encoded for the policy: the features, the padding mask they
+/// must be read with (text cross-attention keys at mask 0 must be ignored), and the
+/// tokenisation (to report truncation).
+#[derive(Debug, Clone)]
+pub struct EncodedInstructions {
+    /// `[B, L, d_model]` f32; rows at padded positions are meaningless.
+    pub hidden: candle_core::Tensor,
+    /// `[B, L]` f32, 1 for real tokens, 0 for padding.
+    pub mask: candle_core::Tensor,
+    pub tokenized: Vec<TokenizedInstruction>,
+}
+
+/// Tokenises (EOS appended, truncated to `max_tokens`), pads and encodes `texts` in one
+/// batch on the encoder's device: the once-per-request text path of a plan.
+pub fn encode_instructions(
+    encoder: &T5TextEncoder,
+    tokenizer: &InstructionTokenizer,
+    texts: &[&str],
+    max_tokens: usize,
+) -> Result<EncodedInstructions, TextError> {
+    let tokenized = texts
+        .iter()
+        .map(|t| tokenizer.encode(t, max_tokens))
+        .collect::<Result<Vec<_>, _>>()?;
+    let vocab = encoder.config().vocab_size;
+    if let Some(bad) = tokenized
+        .iter()
+        .flat_map(|t| t.ids.iter())
+        .find(|&&id| id as usize >= vocab)
+    {
+        return Err(TextError::InvalidArgument {
+            field: "input_ids",
+            message: format!("token id {bad} is outside the encoder's vocab_size {vocab}"),
+        });
+    }
+    let (ids, mask) = pad_batch(&tokenized, tokenizer.pad_id(), encoder.device())?;
+    let hidden = encoder.forward(&ids, &mask)?;
+    Ok(EncodedInstructions {
+        hidden,
+        mask,
+        tokenized,
+    })
+}
+
 /// Reads a T5 `config.json` (HF field names; unknown fields ignored).
 pub fn read_t5_config(path: &Path) -> Result<T5Config, TextError> {
     let bytes = std::fs::read(path).map_err(|source| TextError::Io {

@@ -13,6 +13,8 @@
 //!   drop gradients. Softmax is `candle_nn::ops::softmax` and the T5 layer norm is the
 //!   explicit `x / sqrt(mean(x^2) + eps) * w`.
 //! - **Encoder only**, no KV cache, no decoder: the policy only needs token features.
+//! - **Dropout** only in [`T5TextEncoder::forward_t`] with `train = true`, at the places
+//!   transformers applies it; `forward` is deterministic inference.
 //! - **Initialisation** follows transformers' `T5PreTrainedModel._init_weights` so a
 //!   `VarMap`-backed build starts where a freshly initialised HF model would.
 //! - **Relative position buckets** are computed in f32 with the same operation order as
@@ -112,7 +114,7 @@ pub struct T5Config {
     pub relative_attention_num_buckets: usize,
     #[serde(default = "default_max_distance")]
     pub relative_attention_max_distance: usize,
-    /// Recorded for completeness; this encoder applies no dropout (see module docs).
+    /// Applied only by [`T5TextEncoder::forward_t`] with `train = true`.
     #[serde(default = "default_dropout")]
     pub dropout_rate: f64,
     #[serde(default = "default_eps")]
@@ -320,16 +322,29 @@ impl T5LayerFF {
         })
     }
 
-    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+    fn forward(&self, xs: &Tensor, dropout: f32) -> Result<Tensor> {
         let ys = self.layer_norm.forward(xs)?;
-        let ys = match &self.ffn {
-            FeedForward::Plain { wi, wo } => wo.forward(&self.act.activate(&wi.forward(&ys)?)?)?,
-            FeedForward::Gated { wi_0, wi_1, wo } => {
-                let gate = self.act.activate(&wi_0.forward(&ys)?)?;
-                wo.forward(&(gate * wi_1.forward(&ys)?)?)?
+        let hidden = match &self.ffn {
+            FeedForward::Plain { wi, .. } => self.act.activate(&wi.forward(&ys)?)?,
+            FeedForward::Gated { wi_0, wi_1, .. } => {
+                (self.act.activate(&wi_0.forward(&ys)?)? * wi_1.forward(&ys)?)?
             }
         };
-        xs + ys
+        let wo = match &self.ffn {
+            FeedForward::Plain { wo, .. } | FeedForward::Gated { wo, .. } => wo,
+        };
+        let ys = wo.forward(&apply_dropout(&hidden, dropout)?)?;
+        xs + apply_dropout(&ys, dropout)?
+    }
+}
+
+/// Inverted dropout with differentiable ops (`candle_nn::ops::dropout` multiplies by a
+/// random mask); identity when `p` is 0.
+fn apply_dropout(xs: &Tensor, p: f32) -> Result<Tensor> {
+    if p <= 0.0 {
+        Ok(xs.clone())
+    } else {
+        candle_nn::ops::dropout(xs, p)
     }
 }
 
@@ -429,7 +444,7 @@ impl T5Attention {
 
     /// `bias`: `[B or 1, heads, L, L]`, position bias plus padding mask. T5 does not
     /// scale the scores by `1/sqrt(d_kv)` (folded into the initialisation).
-    fn forward(&self, xs: &Tensor, bias: &Tensor) -> Result<Tensor> {
+    fn forward(&self, xs: &Tensor, bias: &Tensor, dropout: f32) -> Result<Tensor> {
         let (b, l, _) = xs.dims3()?;
         let heads = |t: Tensor| -> Result<Tensor> {
             t.reshape((b, l, self.num_heads, self.d_kv))?
@@ -439,10 +454,14 @@ impl T5Attention {
         let q = heads(self.q.forward(xs)?)?;
         let k = heads(self.k.forward(xs)?)?;
         let v = heads(self.v.forward(xs)?)?;
+        // Scores and softmax in f32 whatever the weight dtype, as transformers does
+        // (the f32::MIN mask bias would also overflow to -inf in bf16).
         let scores = q
             .matmul(&k.t()?)?
-            .broadcast_add(&bias.to_dtype(q.dtype())?)?;
-        let weights = candle_nn::ops::softmax(&scores, D::Minus1)?;
+            .to_dtype(DType::F32)?
+            .broadcast_add(bias)?;
+        let weights = candle_nn::ops::softmax(&scores, D::Minus1)?.to_dtype(v.dtype())?;
+        let weights = apply_dropout(&weights, dropout)?;
         let out =
             weights
                 .matmul(&v)?
@@ -470,10 +489,12 @@ impl T5Block {
         })
     }
 
-    fn forward(&self, xs: &Tensor, bias: &Tensor) -> Result<Tensor> {
-        let ys = self.attn.forward(&self.attn_norm.forward(xs)?, bias)?;
-        let xs = (xs + ys)?;
-        self.ff.forward(&xs)
+    fn forward(&self, xs: &Tensor, bias: &Tensor, dropout: f32) -> Result<Tensor> {
+        let ys = self
+            .attn
+            .forward(&self.attn_norm.forward(xs)?, bias, dropout)?;
+        let xs = (xs + apply_dropout(&ys, dropout)?)?;
+        self.ff.forward(&xs, dropout)
     }
 }
 
@@ -541,18 +562,40 @@ impl T5TextEncoder {
         self.cfg.d_model
     }
 
+    /// Device of the weights (where `forward` expects its inputs).
+    pub fn device(&self) -> &candle_core::Device {
+        self.embed_tokens.embeddings().device()
+    }
+
     /// The configuration the encoder was built with.
     pub fn config(&self) -> &T5Config {
         &self.cfg
     }
 
-    /// Encodes a padded batch.
+    /// Encodes a padded batch (inference: no dropout).
     ///
     /// `input_ids`: `[B, L]` u32; `attention_mask`: `[B, L]` f32 with 1 for real tokens
     /// and 0 for padding. Returns `[B, L, d_model]` f32. Outputs at real positions equal
     /// the encoding of the unpadded sequence (to float rounding); outputs at padded
-    /// positions are meaningless and must be masked by the consumer.
+    /// positions are finite but meaningless and must be masked by the consumer.
     pub fn forward(&self, input_ids: &Tensor, attention_mask: &Tensor) -> Result<Tensor> {
+        self.forward_t(input_ids, attention_mask, false)
+    }
+
+    /// As [`Self::forward`]; with `train` the config's `dropout_rate` is applied where
+    /// transformers applies it (embedding, attention weights, FFN hidden, each residual
+    /// branch, final output). Dropout draws from the device RNG.
+    pub fn forward_t(
+        &self,
+        input_ids: &Tensor,
+        attention_mask: &Tensor,
+        train: bool,
+    ) -> Result<Tensor> {
+        let dropout = if train {
+            self.cfg.dropout_rate as f32
+        } else {
+            0.0
+        };
         let (b, l) = input_ids.dims2()?;
         let (mb, ml) = attention_mask.dims2()?;
         if (mb, ml) != (b, l) {
@@ -565,9 +608,10 @@ impl T5TextEncoder {
                 "input_ids has zero length: an encoded instruction has at least its EOS"
             );
         }
-        let mut xs = self
+        let xs = self
             .embed_tokens
             .forward(&input_ids.to_dtype(DType::U32)?)?;
+        let mut xs = apply_dropout(&xs, dropout)?;
         // (1 - mask) * f32::MIN, shaped [B, 1, 1, L], as transformers'
         // `get_extended_attention_mask`.
         let mask_bias = ((attention_mask.to_dtype(DType::F32)?.affine(-1.0, 1.0)?)
@@ -578,8 +622,8 @@ impl T5TextEncoder {
             None => mask_bias,
         };
         for block in &self.blocks {
-            xs = block.forward(&xs, &bias)?;
+            xs = block.forward(&xs, &bias, dropout)?;
         }
-        self.final_layer_norm.forward(&xs)?.to_dtype(DType::F32)
+        apply_dropout(&self.final_layer_norm.forward(&xs)?, dropout)?.to_dtype(DType::F32)
     }
 }
