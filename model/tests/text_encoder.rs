@@ -229,3 +229,38 @@ fn dropout_applies_only_in_training_and_keeps_gradients() {
         assert!(g.iter().all(|x| x.is_finite()));
     }
 }
+
+/// Timing of the `small` preset's encoder (run with `--ignored --nocapture`): it runs
+/// once per plan request and once per training step, so it must stay cheap.
+#[test]
+#[ignore]
+fn small_preset_timing() {
+    let cfg = T5Config::small();
+    let (varmap, enc) = build(&cfg);
+    let dev = Device::Cpu;
+    let (b, l) = (8usize, 40usize);
+    let ids: Vec<u32> = (0..b * l)
+        .map(|i| (i * 7919 % (cfg.vocab_size - 3) + 3) as u32)
+        .collect();
+    let ids = Tensor::from_vec(ids, (b, l), &dev).unwrap();
+    let mask = Tensor::ones((b, l), DType::F32, &dev).unwrap();
+    let _ = enc.forward(&ids, &mask).unwrap();
+    let n = 10;
+    let t = std::time::Instant::now();
+    for _ in 0..n {
+        let _ = enc.forward(&ids, &mask).unwrap();
+    }
+    let fwd = t.elapsed().as_secs_f64() / n as f64;
+    let t = std::time::Instant::now();
+    for _ in 0..n {
+        let out = enc.forward_t(&ids, &mask, true).unwrap();
+        let _ = out.sqr().unwrap().mean_all().unwrap().backward().unwrap();
+    }
+    let fb = t.elapsed().as_secs_f64() / n as f64;
+    let params: usize = varmap.all_vars().iter().map(|v| v.elem_count()).sum();
+    println!(
+        "small T5 ({params} params), batch {b}x{l}: forward {:.2} ms, forward+backward {:.2} ms",
+        fwd * 1e3,
+        fb * 1e3
+    );
+}
