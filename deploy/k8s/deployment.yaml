@@ -22,8 +22,9 @@ spec:
         app.kubernetes.io/name: worldfly-server
         app.kubernetes.io/component: planner
     spec:
-      # Longer than WORLDFLY_DRAIN_TIMEOUT (30 s) plus the preStop pause, so
-      # in-flight Plans finish before the kubelet sends SIGKILL.
+      # Longer than preStop (5 s) + WORLDFLY_SHUTDOWN_GRACE (1 s) +
+      # WORLDFLY_DRAIN_TIMEOUT (30 s), so in-flight Plans finish before the
+      # kubelet sends SIGKILL.
       terminationGracePeriodSeconds: 45
       securityContext:
         runAsNonRoot: true
@@ -54,6 +55,9 @@ spec:
               value: "bf16"
             - name: WORLDFLY_DRAIN_TIMEOUT
               value: "30"
+            # NOT_SERVING this long before new calls are refused.
+            - name: WORLDFLY_SHUTDOWN_GRACE
+              value: "1"
             - name: WORLDFLY_MAX_BATCH_SIZE
               value: "16"
             - name: WORLDFLY_LOG_FORMAT
