@@ -201,3 +201,22 @@ fn loading_errors_name_the_file() {
         .to_string();
     assert!(err.contains("checkpoint"), "{err}");
 }
+
+#[test]
+fn bf16_weights_run_and_stay_close() {
+    let (enc, _, _) =
+        worldfly_model::text::load_t5_dir_with_dtype(&fixture_dir(), &Device::Cpu, DType::BF16)
+            .unwrap();
+    let exp = expected();
+    let ids = exp["batch_ids"].to_dtype(DType::U32).unwrap();
+    let mask = exp["batch_mask"].to_dtype(DType::F32).unwrap();
+    let out = enc.forward(&ids, &mask).unwrap();
+    assert_eq!(out.dtype(), DType::F32);
+    let m = mask.unsqueeze(2).unwrap();
+    let err = max_abs_diff(
+        &out.broadcast_mul(&m).unwrap(),
+        &exp["batch_out"].broadcast_mul(&m).unwrap(),
+    );
+    println!("bf16 weights: max abs error {err:e}");
+    assert!(err < 0.1, "bf16 error {err}");
+}
