@@ -356,6 +356,7 @@ pub enum Stream {
     Vae = 3,
     Validation = 4,
     Holdout = 5,
+    Init = 6,
 }
 
 /// The ChaCha8 generator for `(seed, purpose, index)`: the trainer never keeps

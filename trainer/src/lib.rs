@@ -6,8 +6,10 @@
 //! * [`cache`]: the latent cache (stage c).
 //! * [`optim`]: AdamW with exportable state, global-norm clipping, schedule.
 //! * [`checkpoint`]: atomic checkpoints with SHA-256 manifests.
+//! * [`init`]: seeded parameter initialisation.
 //! * [`atomic`]: crash-safe file and directory writes.
 //! * [`report`]: JSONL log and loss-curve PNG.
+//! * [`synthetic`]: a synthetic dataset in the datagen layout (tests, benchmarks).
 //! * [`pipeline`]: the stages, the training loop, validation, the model directory.
 
 pub mod atomic;
@@ -15,8 +17,10 @@ pub mod cache;
 pub mod checkpoint;
 pub mod data;
 pub mod error;
+pub mod init;
 pub mod optim;
 pub mod pipeline;
 pub mod report;
+pub mod synthetic;
 
 pub use error::{Result, TrainerError};

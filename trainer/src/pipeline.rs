@@ -19,7 +19,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor, Var};
-use candle_nn::{VarBuilder, VarMap};
+use candle_nn::VarMap;
 use serde::{Deserialize, Serialize};
 use worldfly_model::checkpoint as mckpt;
 use worldfly_model::codec::{psnr, ssim, ConvVae, FrameCodec, CONV_VAE_PREFIX};
@@ -34,6 +34,7 @@ use crate::cache::{self, LatentStore};
 use crate::checkpoint;
 use crate::data::{frames_to_tensor, load_frame, rng_for, BatchSampler, DataCursor, Dataset, SampleRef, Stream};
 use crate::error::{Result, TrainerError};
+use crate::init::SeededVarMap;
 use crate::optim::{clip_grad_norm, AdamW, AdamWConfig, LrSchedule};
 use crate::report::{self, LogEntry};
 
@@ -194,52 +195,15 @@ pub struct Policy {
 }
 
 impl Policy {
-    /// Fresh weights. Candle's initialisers draw from an unseeded generator,
-    /// so the trainer overwrites every variable with a draw from the run seed
-    /// (same init distribution scale as built) to make runs reproducible.
+    /// Fresh weights drawn from `seed` ([`SeededVarMap`]: candle's own
+    /// initialisers are unseeded).
     pub fn new(cfg: &WorldFlyConfig, device: &Device, seed: u64) -> Result<Self> {
         let varmap = VarMap::new();
-        let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
+        let vb = SeededVarMap::var_builder(&varmap, seed, DType::F32, device);
         let text = T5TextEncoder::new(&cfg.text, vb.pp(mckpt::TEXT_PREFIX))?;
         let denoiser = DualBranchTransformer::new(&cfg.dual_branch(), vb.pp(mckpt::TRANSFORMER_PREFIX))?;
-        reseed_vars(&varmap, seed)?;
         Ok(Self { varmap, text, denoiser })
     }
-}
-
-/// Redraws every variable from `seed`: a variable with spread keeps its
-/// empirical std (normal init with that std); constant ones (norm gains,
-/// zero biases) are kept. Deterministic given names and shapes.
-fn reseed_vars(varmap: &VarMap, seed: u64) -> Result<()> {
-    use rand::Rng;
-    for (i, (_, var)) in named_vars(varmap)?.into_iter().enumerate() {
-        let t = var.as_tensor().to_dtype(DType::F32)?.flatten_all()?;
-        let vals = t.to_vec1::<f32>()?;
-        let n = vals.len() as f64;
-        let mean = vals.iter().map(|&x| f64::from(x)).sum::<f64>() / n.max(1.0);
-        let var_ = vals.iter().map(|&x| (f64::from(x) - mean).powi(2)).sum::<f64>() / n.max(1.0);
-        if vals.len() < 2 || var_ <= 1e-20 {
-            continue;
-        }
-        let std = var_.sqrt() as f32;
-        let mut rng = rng_for(seed, Stream::Vae, 1_000_000 + i as u64);
-        let fresh: Vec<f32> = (0..vals.len()).map(|_| mean as f32 + std * rng.sample::<f32, _>(rand_distr_normal())).collect();
-        var.set(&Tensor::from_vec(fresh, var.dims(), var.device())?.to_dtype(var.dtype())?)?;
-    }
-    Ok(())
-}
-
-fn rand_distr_normal() -> impl rand::distr::Distribution<f32> {
-    // Box-Muller over two uniforms, so no extra dependency is needed.
-    struct N;
-    impl rand::distr::Distribution<f32> for N {
-        fn sample<R: rand::Rng + ?Sized>(&self, rng: &mut R) -> f32 {
-            let u1: f32 = 1.0 - rng.random::<f32>();
-            let u2: f32 = rng.random::<f32>();
-            (-2.0 * u1.ln()).sqrt() * (2.0 * std::f32::consts::PI * u2).cos()
-        }
-    }
-    N
 }
 
 /// Tokenised instructions of every episode.
@@ -449,9 +413,8 @@ fn fit_vae(rc: &RunConfig, vae_cfg: &worldfly_model::codec::ConvVaeConfig, ds: &
     use rand::Rng;
     let [h, w] = vae_cfg.image_size;
     let varmap = VarMap::new();
-    let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
+    let vb = SeededVarMap::var_builder(&varmap, rc.seed ^ 0x5641_4500, DType::F32, device);
     let vae = ConvVae::new(vae_cfg.clone(), vb.pp(CONV_VAE_PREFIX))?;
-    reseed_vars(&varmap, rc.seed ^ 0x5641_4500)?;
     let named: Vec<(String, Var)> = {
         let trainable = vae.trainable_vars(&varmap)?;
         named_vars(&varmap)?.into_iter().filter(|(_, v)| trainable.iter().any(|t| t.as_tensor().id() == v.as_tensor().id())).collect()

@@ -1,0 +1,140 @@
+//! End-to-end tests of the trainer on the tiny preset (seconds each).
+
+mod common;
+
+use candle_core::Device;
+use worldfly_model::transformer::Variant;
+use worldfly_trainer::pipeline;
+use worldfly_trainer::report::read_log;
+use worldfly_trainer::TrainerError;
+
+#[test]
+fn short_run_lowers_the_loss_and_writes_a_complete_model_dir() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let data = tmp.path().join("data");
+    common::make_dataset(&data, 6, 8);
+    let val = tmp.path().join("val");
+    common::make_dataset(&val, 2, 6);
+    let mut rc = common::tiny_run(&data, tmp.path(), 40);
+    rc.vae_steps = 10;
+    rc.val_easy = Some(val.clone());
+    let summary = pipeline::run(&rc, &Device::Cpu).expect("training run");
+    assert!(!summary.halted);
+    let log = read_log(&rc.work_dir.join("training_log.jsonl")).expect("log");
+    assert_eq!(log.len(), 40);
+    let mean = |xs: &[worldfly_trainer::report::LogEntry]| xs.iter().map(|e| e.loss).sum::<f64>() / xs.len() as f64;
+    let (first, last) = (mean(&log[..8]), mean(&log[log.len() - 8..]));
+    assert!(last < 0.7 * first, "loss did not fall enough: first 8 steps {first:.4}, last 8 steps {last:.4}");
+    let out = summary.model_dir.expect("model dir");
+    for f in ["config.json", "model.safetensors", "vae.safetensors", "tokenizer.json", "training_log.jsonl", "loss_curve.png", "validation.json"] {
+        assert!(out.join(f).is_file(), "{f} missing from the model directory");
+    }
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("validation.json")).expect("read")).expect("json");
+    let easy = &v["sets"]["test-easy"];
+    assert!(easy["flow_loss"].as_f64().is_some_and(f64::is_finite), "{v}");
+    assert!(easy["action_accuracy_first"].as_f64().is_some(), "{v}");
+    assert!(easy["imagined_psnr_db"].as_f64().is_some_and(|p| p > 0.0), "{v}");
+    assert!(v["sets"]["train-holdout"]["flow_loss"].as_f64().is_some(), "{v}");
+    assert!(v["vae"]["reconstruction_psnr_db"].as_f64().is_some(), "{v}");
+    // The loss curve is a real PNG.
+    let img = image::open(out.join("loss_curve.png")).expect("png");
+    assert_eq!((img.width(), img.height()), (960, 600));
+    // Rerunning the same command is a no-op: the model directory is complete.
+    let again = pipeline::run(&rc, &Device::Cpu).expect("rerun");
+    assert_eq!(again.model_dir.as_deref(), Some(out.as_path()));
+}
+
+#[test]
+fn kill_and_resume_reproduces_the_uninterrupted_run() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let data = tmp.path().join("data");
+    common::make_dataset(&data, 4, 6);
+
+    // Uninterrupted reference: 12 steps, checkpoints every 5.
+    let ref_root = tmp.path().join("ref");
+    let mut reference = common::tiny_run(&data, &ref_root, 12);
+    reference.vae_steps = 4;
+    pipeline::run(&reference, &Device::Cpu).expect("reference run");
+    let ref_log = read_log(&reference.work_dir.join("training_log.jsonl")).expect("log");
+
+    // Interrupted: same stages (copied, so they are skipped), killed after
+    // 8 updates (last checkpoint at 5), then resumed.
+    let run_root = tmp.path().join("run");
+    let mut rc = common::tiny_run(&data, &run_root, 12);
+    rc.vae_steps = 4;
+    common::copy_stages(&reference.work_dir, &rc.work_dir);
+    rc.halt_after_step = Some(8);
+    let halted = pipeline::run(&rc, &Device::Cpu).expect("halted run");
+    assert!(halted.halted && halted.step == 8 && halted.model_dir.is_none());
+    assert!(!rc.out.exists(), "no model directory after a kill");
+    assert_eq!(read_log(&rc.work_dir.join("training_log.jsonl")).expect("log").len(), 8);
+
+    // Without --resume the existing checkpoints are not silently overwritten.
+    rc.halt_after_step = None;
+    let refused = pipeline::run(&rc, &Device::Cpu);
+    assert!(matches!(refused, Err(TrainerError::Run(ref m)) if m.contains("--resume")), "{refused:?}");
+
+    // A different schedule is refused on resume.
+    rc.resume = true;
+    let mut other = rc.clone();
+    other.lr *= 2.0;
+    assert!(matches!(pipeline::run(&other, &Device::Cpu), Err(TrainerError::Config { .. })));
+
+    let resumed = pipeline::run(&rc, &Device::Cpu).expect("resumed run");
+    assert_eq!(resumed.step, 12);
+    let log = read_log(&rc.work_dir.join("training_log.jsonl")).expect("log");
+    assert_eq!(log.len(), ref_log.len(), "step count");
+    for (a, b) in log.iter().zip(&ref_log) {
+        assert_eq!(a.step, b.step);
+        assert_eq!(a.lr, b.lr, "schedule differs at step {}", a.step);
+        assert_eq!(a.loss, b.loss, "loss differs at step {}", a.step);
+        assert_eq!(a.grad_norm, b.grad_norm, "grad norm differs at step {}", a.step);
+    }
+    // The resumed model equals the uninterrupted one bit for bit.
+    let wa = candle_core::safetensors::load(rc.out.join("model.safetensors"), &Device::Cpu).expect("weights");
+    let wb = candle_core::safetensors::load(reference.out.join("model.safetensors"), &Device::Cpu).expect("weights");
+    assert_eq!(wa.len(), wb.len());
+    for (name, ta) in &wa {
+        let tb = &wb[name];
+        let diff = (ta - tb).and_then(|d| d.abs()).and_then(|d| d.max_all()).and_then(|d| d.to_scalar::<f32>()).expect("diff");
+        assert_eq!(diff, 0.0, "{name} differs");
+    }
+}
+
+#[test]
+fn truncated_checkpoint_is_refused_with_a_clear_error() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let data = tmp.path().join("data");
+    common::make_dataset(&data, 3, 5);
+    let mut rc = common::tiny_run(&data, tmp.path(), 10);
+    rc.vae_steps = 2;
+    rc.halt_after_step = Some(6);
+    pipeline::run(&rc, &Device::Cpu).expect("run");
+    let ckpt = rc.work_dir.join("checkpoints").join("step-00000005");
+    let weights = ckpt.join("model.safetensors");
+    let len = std::fs::metadata(&weights).expect("meta").len();
+    let f = std::fs::OpenOptions::new().write(true).open(&weights).expect("open");
+    f.set_len(len / 2).expect("truncate");
+    rc.halt_after_step = None;
+    rc.resume = true;
+    let err = pipeline::run(&rc, &Device::Cpu).expect_err("a truncated checkpoint must be refused");
+    let msg = err.to_string();
+    assert!(matches!(err, TrainerError::CorruptCheckpoint { .. }), "{msg}");
+    assert!(msg.contains("model.safetensors") && msg.contains("truncated"), "{msg}");
+    assert!(!rc.out.exists());
+}
+
+#[test]
+fn action_only_variant_trains_from_the_same_command() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let data = tmp.path().join("data");
+    common::make_dataset(&data, 3, 5);
+    let mut rc = common::tiny_run(&data, tmp.path(), 6);
+    rc.variant = Variant::ActionOnly;
+    rc.vae_steps = 2;
+    let s = pipeline::run(&rc, &Device::Cpu).expect("action-only run");
+    let v = s.validation.expect("validation");
+    assert!(v["sets"]["train-holdout"]["imagined_psnr_db"].is_null(), "action-only imagines no frames: {v}");
+    let cfg: serde_json::Value = serde_json::from_slice(&std::fs::read(rc.out.join("config.json")).expect("cfg")).expect("json");
+    assert_eq!(cfg["variant"], "action-only");
+}
