@@ -1,5 +1,287 @@
-//! `sim-client` entry point. Not yet implemented: see issues 3 and 7.
-fn main() {
-    eprintln!("sim-client: not yet implemented (issues 3 and 7)");
-    std::process::exit(2);
+//! `sim-client`: evaluate a policy on the Urban Canyon Traversal benchmark,
+//! export datasets, print statistics and benchmarks.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use worldfly_sim::camera::MapCamera;
+use worldfly_sim::episodes::{sample_candidate, Episode, Split};
+use worldfly_sim::eval::{run_split, Camera, EvalConfig, EvalRun, DEFAULT_MAX_STEPS};
+use worldfly_sim::metrics::DEFAULT_SUCCESS_RADIUS;
+use worldfly_sim::policy::{ExpertPolicy, Policy, RandomPolicy};
+use worldfly_sim::render::{render_bench, CameraParams};
+use worldfly_sim::splits::{Benchmark, CANONICAL_SEED};
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "sim-client",
+    version,
+    about = "Urban Canyon Traversal: evaluate a policy (default), export datasets, statistics, benchmarks",
+    args_conflicts_with_subcommands = true
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Option<Command>,
+    #[command(flatten)]
+    eval: EvalArgs,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Export a split in OpenFly's format with one PNG per step.
+    Datagen(DatagenArgs),
+    /// Trajectory-length and instruction statistics of a split (PNG plots + JSON).
+    Stats(StatsArgs),
+    /// Render frames per second at 224x224 and expert planning time per episode.
+    Bench(BenchArgs),
+}
+
+#[derive(Copy, Clone, Debug, PartialEq, Eq, ValueEnum)]
+enum PolicyKind {
+    /// Replays the A* demonstration (SR = SPL = 1 by construction).
+    Expert,
+    /// Uniform over the 10 primitives at every step (the paper's Random row).
+    Random,
+}
+
+#[derive(Copy, Clone, Debug, PartialEq, Eq, ValueEnum)]
+enum TestSplit {
+    Easy,
+    Hard,
+}
+
+#[derive(Args, Debug)]
+struct EvalArgs {
+    /// Test split to evaluate.
+    #[arg(long, value_enum, default_value = "easy")]
+    split: TestSplit,
+    /// Policy. Defaults to `expert` for now; the model server policy (`server`)
+    /// arrives with issue 7 and will then become the default.
+    #[arg(long, value_enum, default_value = "expert")]
+    policy: PolicyKind,
+    /// Evaluate only the first N episodes of the split.
+    #[arg(long)]
+    episodes: Option<usize>,
+    /// Episode seed (default: the canonical benchmark); the same maps and
+    /// intersection partition are used for every seed.
+    #[arg(long, default_value_t = CANONICAL_SEED)]
+    seed: u64,
+    /// Success radius in metres (WorldFly: 12; OpenFly/AerialVLN: 20).
+    #[arg(long, default_value_t = DEFAULT_SUCCESS_RADIUS)]
+    success_radius: f64,
+    /// Step cap per episode.
+    #[arg(long, default_value_t = DEFAULT_MAX_STEPS)]
+    max_steps: usize,
+    /// Write DIR/episodes.jsonl and DIR/summary.json.
+    #[arg(long, value_name = "DIR")]
+    out: Option<PathBuf>,
+    /// Skip episodes already recorded in DIR/episodes.jsonl.
+    #[arg(long, requires = "out")]
+    resume: bool,
+    /// Seed of the random policy.
+    #[arg(long, default_value_t = 0)]
+    policy_seed: u64,
+}
+
+#[derive(Args, Debug)]
+struct DatagenArgs {
+    #[arg(long, value_enum)]
+    split: Split,
+    #[arg(long, value_name = "DIR")]
+    out: PathBuf,
+    #[arg(long, default_value_t = CANONICAL_SEED)]
+    seed: u64,
+    /// Only the first N episodes.
+    #[arg(long)]
+    episodes: Option<usize>,
+    /// Frame size in pixels (square).
+    #[arg(long, default_value_t = 224)]
+    size: u32,
+}
+
+#[derive(Args, Debug)]
+struct StatsArgs {
+    #[arg(long, value_enum)]
+    split: Split,
+    #[arg(long, value_name = "DIR")]
+    out: PathBuf,
+    #[arg(long, default_value_t = CANONICAL_SEED)]
+    seed: u64,
+}
+
+#[derive(Args, Debug)]
+struct BenchArgs {
+    /// Frames to render in the timed loop.
+    #[arg(long, default_value_t = 500)]
+    frames: usize,
+    /// Episodes to plan for the expert timing.
+    #[arg(long, default_value_t = 50)]
+    episodes: usize,
+}
+
+fn main() -> Result<()> {
+    let cli = Cli::parse();
+    match cli.command {
+        None => evaluate(cli.eval),
+        Some(Command::Datagen(a)) => datagen(a),
+        Some(Command::Stats(a)) => stats(a),
+        Some(Command::Bench(a)) => bench(a),
+    }
+}
+
+fn load_benchmark() -> Result<Benchmark> {
+    let t = Instant::now();
+    let b = Benchmark::canonical().context("building the benchmark maps and intersection partition")?;
+    eprintln!(
+        "benchmark: {} maps, {} train/easy intersections, {} hard intersections ({:.1} s)",
+        b.contexts.len(),
+        b.train_intersections.len(),
+        b.hard_intersections.len(),
+        t.elapsed().as_secs_f64()
+    );
+    Ok(b)
+}
+
+fn split_episodes(bench: &Benchmark, split: Split, seed: u64, limit: Option<usize>) -> Result<Vec<Episode>> {
+    let t = Instant::now();
+    let count = Benchmark::default_count(split);
+    let mut eps = bench.generate(split, seed, count).with_context(|| format!("generating split {split}"))?;
+    if let Some(n) = limit {
+        eps.truncate(n);
+    }
+    eprintln!("split {split}: {} episodes (seed {seed}, {:.1} s)", eps.len(), t.elapsed().as_secs_f64());
+    Ok(eps)
+}
+
+fn evaluate(args: EvalArgs) -> Result<()> {
+    if !(args.success_radius > 0.0) {
+        bail!("--success-radius must be positive, got {}", args.success_radius);
+    }
+    if args.max_steps == 0 {
+        bail!("--max-steps must be at least 1");
+    }
+    let split = match args.split {
+        TestSplit::Easy => Split::Easy,
+        TestSplit::Hard => Split::Hard,
+    };
+    let bench = load_benchmark()?;
+    let episodes = split_episodes(&bench, split, args.seed, args.episodes)?;
+    let mut policy: Box<dyn Policy> = match args.policy {
+        PolicyKind::Expert => Box::new(ExpertPolicy::default()),
+        PolicyKind::Random => Box::new(RandomPolicy::new(args.policy_seed)),
+    };
+    let cameras: Vec<(String, MapCamera)> = if policy.needs_frames() {
+        bench.contexts.iter().map(|c| (c.map.name.clone(), MapCamera::new(&c.map, CameraParams::default()))).collect()
+    } else {
+        Vec::new()
+    };
+    let world = |e: &Episode| {
+        let ctx = bench.context(&e.map)?;
+        let cam = cameras.iter().find(|(n, _)| *n == e.map).map(|(_, c)| c as &dyn Camera);
+        Some((ctx.kinematics(), cam))
+    };
+    let bar = ProgressBar::new(episodes.len() as u64);
+    bar.set_style(
+        ProgressStyle::with_template("{bar:40} {pos}/{len} episodes  {msg}  [{elapsed_precise} < {eta}]")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let successes = std::sync::atomic::AtomicUsize::new(0);
+    let progress = |done: usize, _total: usize, r: &worldfly_sim::metrics::EpisodeRecord| {
+        if r.success {
+            successes.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        }
+        let s = successes.load(std::sync::atomic::Ordering::Relaxed);
+        bar.set_position(done as u64);
+        bar.set_message(format!("SR {:.1}%", 100.0 * s as f64 / done.max(1) as f64));
+    };
+    let run = EvalRun {
+        split: split.name(),
+        config: EvalConfig { max_steps: args.max_steps, success_radius: args.success_radius },
+        out_dir: args.out.as_deref(),
+        resume: args.resume,
+        progress: Some(&progress),
+    };
+    let summary = run_split(&run, policy.as_mut(), &episodes, &world)?;
+    bar.finish_and_clear();
+    println!("{}", summary.table());
+    if let Some(dir) = &args.out {
+        println!("wrote {} and {}", dir.join("episodes.jsonl").display(), dir.join("summary.json").display());
+    }
+    Ok(())
+}
+
+fn datagen(args: DatagenArgs) -> Result<()> {
+    let bench = load_benchmark()?;
+    let episodes = split_episodes(&bench, args.split, args.seed, args.episodes)?;
+    let camera = CameraParams { width: args.size, height: args.size, ..CameraParams::default() };
+    let bar = ProgressBar::new(episodes.len() as u64);
+    bar.set_style(
+        ProgressStyle::with_template("{bar:40} {pos}/{len} episodes [{elapsed_precise} < {eta}]")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let t = Instant::now();
+    let index = worldfly_sim::datagen::export(&bench, args.split, &episodes, &args.out, &camera, &|| bar.inc(1))?;
+    bar.finish_and_clear();
+    let frames: usize = episodes.iter().map(|e| e.expert_actions.len()).sum();
+    println!(
+        "wrote {} episodes, {} frames to {} in {:.1} s (index {})",
+        episodes.len(),
+        frames,
+        args.out.display(),
+        t.elapsed().as_secs_f64(),
+        index.display()
+    );
+    Ok(())
+}
+
+fn stats(args: StatsArgs) -> Result<()> {
+    let bench = load_benchmark()?;
+    let episodes = split_episodes(&bench, args.split, args.seed, None)?;
+    let report = worldfly_sim::stats::write_stats(&episodes, args.split, &args.out)?;
+    println!("{}", serde_json::to_string_pretty(&report.headline())?);
+    println!("wrote plots and stats.json to {}", args.out.display());
+    Ok(())
+}
+
+fn bench(args: BenchArgs) -> Result<()> {
+    let bench = load_benchmark()?;
+    let cam = CameraParams::default();
+    let map = &bench.contexts[0].map;
+    let r = render_bench(map, &cam, args.frames);
+    println!(
+        "render: {} frames at {}x{} in {:.2} s = {:.0} frames/s ({} threads; setup {:.2} s)",
+        r.frames, r.width, r.height, r.seconds, r.fps, r.threads, r.setup_seconds
+    );
+    // Expert: plan candidates of the easy split until `episodes` are accepted.
+    let pool = bench.split_intersections(Split::Easy);
+    let (mut plan_ms, mut total_ms, mut expansions) = (Vec::new(), Vec::new(), Vec::new());
+    let mut i = 0u64;
+    while plan_ms.len() < args.episodes && i < 20 * args.episodes as u64 + 100 {
+        let inter = &bench.intersections[pool[i as usize % pool.len()]];
+        let ctx = &bench.contexts[inter.map_index];
+        let t = Instant::now();
+        if let Some((_, plan)) = sample_candidate(ctx, Split::Easy, 7, i, inter.id, inter.node, &bench.sampling, &bench.expert) {
+            total_ms.push(t.elapsed().as_secs_f64() * 1e3);
+            plan_ms.push(plan.planning_ms);
+            expansions.push(plan.expansions as f64);
+        }
+        i += 1;
+    }
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
+    let mut sorted = plan_ms.clone();
+    sorted.sort_by(f64::total_cmp);
+    let p95 = sorted.get(((sorted.len() as f64 * 0.95) as usize).min(sorted.len().saturating_sub(1))).copied().unwrap_or(0.0);
+    println!(
+        "expert: {} episodes, A* {:.1} ms/episode mean ({:.1} ms p95, {:.0} expansions mean); with heuristic field and instruction {:.1} ms/episode",
+        plan_ms.len(),
+        mean(&plan_ms),
+        p95,
+        mean(&expansions),
+        mean(&total_ms)
+    );
+    Ok(())
 }

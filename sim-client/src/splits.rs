@@ -210,3 +210,55 @@ fn too_close(a: &Episode, b: &Episode) -> bool {
 pub fn overlapping(a: &[Episode], b: &[Episode]) -> bool {
     a.iter().any(|x| b.iter().any(|y| too_close(x, y)))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::citygen::{generate, CityParams};
+    use crate::eval::{run_episode, EvalConfig};
+    use crate::metrics::EndedBy;
+    use crate::policy::ExpertPolicy;
+
+    /// Three small maps (two training, one held out): fast enough for a debug test.
+    fn small_benchmark() -> Benchmark {
+        let p = CityParams { size: [320.0, 320.0], landmarks: 2, ..CityParams::default() };
+        let maps = vec![generate("t-a", 11, &p), generate("t-b", 12, &p), generate("t-hard", 13, &p)];
+        Benchmark::from_maps(maps, "t-hard", 8, 4).unwrap()
+    }
+
+    #[test]
+    fn splits_respect_the_partition_and_are_disjoint() {
+        let b = small_benchmark();
+        assert_eq!(b.train_intersections.len(), 8);
+        assert_eq!(b.hard_intersections.len(), 4);
+        for id in &b.hard_intersections {
+            assert!(!b.train_intersections.contains(id));
+            assert_eq!(b.intersections[*id].map, "t-hard");
+        }
+        let train = b.generate(Split::Train, 1, 24).unwrap();
+        let easy = b.generate(Split::Easy, 1, 10).unwrap();
+        let hard = b.generate(Split::Hard, 1, 6).unwrap();
+        // TEST-HARD intersections and its map never appear in train.
+        assert!(train.iter().all(|e| b.train_intersections.contains(&e.intersection) && e.map != "t-hard"));
+        assert!(hard.iter().all(|e| b.hard_intersections.contains(&e.intersection) && e.map == "t-hard"));
+        // Easy stays at seen intersections but shares no episode with train.
+        assert!(easy.iter().all(|e| b.train_intersections.contains(&e.intersection)));
+        assert!(!overlapping(&train, &easy));
+        // Ids are unique and dense; routes respect the limits.
+        for (k, e) in train.iter().enumerate() {
+            assert_eq!(e.id, format!("train-{k:04}"));
+            assert!(e.expert_length >= 60.0 && e.expert_length <= 300.0, "{}", e.expert_length);
+            assert!(e.expert_actions.len() <= 80);
+            assert!(!e.instruction.is_empty());
+        }
+        // Deterministic, and a different seed draws different episodes.
+        assert_eq!(b.generate(Split::Hard, 1, 6).unwrap(), hard);
+        assert_ne!(b.generate(Split::Hard, 2, 6).unwrap(), hard);
+        // Every demonstration replays to success with SPL 1.
+        for e in easy.iter().chain(&hard) {
+            let ctx = b.context(&e.map).unwrap();
+            let r = run_episode(&mut ExpertPolicy::default(), e, ctx.kinematics(), None, EvalConfig::default()).unwrap();
+            assert_eq!((r.success, r.spl, r.ended_by), (true, 1.0, EndedBy::Stop), "{}", e.id);
+        }
+    }
+}
