@@ -8,6 +8,7 @@
 //! - [`uav`]: kinematics of the 10 primitives and the collision rule.
 //! - [`metrics`]: NE, SR, OSR, SPL, ... and the summary.
 //! - [`citygen`]: seeded procedural cities and the canonical benchmark maps.
+//! - [`render`]: first-person CPU renderer (column sweep over the grid) and its benchmark.
 
 pub mod city;
 pub mod pose;
@@ -17,3 +18,4 @@ pub mod metrics;
 pub mod skeleton;
 pub mod uav;
 pub mod citygen;
+pub mod render;
