@@ -308,6 +308,32 @@ mod tests {
     }
 
     #[test]
+    fn hand_written_file_as_documented_loads() {
+        // The shape shown in docs/map-format.md.
+        let text = r#"{
+          "format_version": 1, "name": "mine", "seed": 0,
+          "bounds": { "min": [0.0, 0.0], "max": [100.0, 100.0] },
+          "streets": [ { "name": "Elm Street", "from": [50.0, 0.0], "to": [50.0, 100.0], "width": 14.0 } ],
+          "buildings": [
+            { "id": 1, "footprint": [[10, 10], [30, 10], [30, 30], [10, 30]], "height": 40,
+              "color": [200, 30, 30],
+              "windows": { "floor_height": 3.5, "spacing": 3, "width_fraction": 0.5, "height_fraction": 0.5, "color": [30, 40, 50] },
+              "landmark": { "description": "the red tower", "kind": "tower" } },
+            { "id": 2, "footprint": [[60, 10], [80, 10], [70, 30]], "height": 12,
+              "color": [120, 120, 120],
+              "windows": { "floor_height": 3.0, "spacing": 4, "width_fraction": 0.4, "height_fraction": 0.6, "color": [30, 40, 50] } }
+          ]
+        }"#;
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("mine.json");
+        std::fs::write(&path, text).unwrap();
+        let m = CityMap::load(&path).unwrap();
+        assert_eq!(m.buildings.len(), 2);
+        assert_eq!(m.buildings[0].landmark.as_ref().map(|l| l.kind), Some(LandmarkKind::Tower));
+        assert!(m.buildings[1].landmark.is_none());
+    }
+
+    #[test]
     fn generated_map_round_trips_through_json() {
         let m = crate::citygen::generate("rt", 5, &crate::citygen::CityParams::default());
         let text = serde_json::to_string(&m).unwrap();
