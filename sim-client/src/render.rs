@@ -395,8 +395,8 @@ impl Renderer {
     }
 
     #[inline]
-    fn fog(&self, dist: f64) -> f32 {
-        let i = (dist / FOG_LUT_STEP) as usize;
+    fn fog(&self, dist: f32) -> f32 {
+        let i = (dist * (1.0 / FOG_LUT_STEP as f32)) as usize;
         if i < FOG_LUT_LEN {
             self.fog_lut[i]
         } else {
@@ -439,10 +439,10 @@ impl Renderer {
                 (lk.roof.map(|v| v * lit), d)
             }
         };
-        let dist3 = d * (1.0 + k * k).sqrt();
+        let dist3 = d as f32 * (1.0 + (k * k) as f32).sqrt();
         let f = self.fog(dist3);
         let hz = self.sky_horizon;
-        to_u8([0, 1, 2].map(|c| color[c] * f + hz[c] * (1.0 - f)))
+        to_u8([0, 1, 2].map(|c| hz[c] + (color[c] - hz[c]) * f))
     }
 
     /// Per-facade-column constants of a wall pixel run: everything that
@@ -528,7 +528,9 @@ impl Renderer {
 
 #[inline]
 fn to_u8(c: [f32; 3]) -> [u8; 3] {
-    c.map(|v| v.clamp(0.0, 255.0) as u8)
+    // Clamp first, then a plain truncating conversion (cheaper than the
+    // saturating `f32 as u8`, identical result on the clamped range).
+    c.map(|v| v.clamp(0.0, 255.0) as i32 as u8)
 }
 
 #[inline]
@@ -883,6 +885,35 @@ mod tests {
         assert!(walls > checked / 5 && roofs > 50, "walls {walls} roofs {roofs} of {checked}");
         eprintln!("{mismatched} of {checked} pixels differ from cast_ray");
         assert!(mismatched * 1000 <= checked, "{mismatched} of {checked} pixels disagree with cast_ray");
+    }
+
+    #[test]
+    fn odd_poses_render_without_panicking() {
+        let map = small_map();
+        let r = Renderer::new(&map);
+        let cam = CameraParams { width: 16, height: 12, hfov_deg: 90.0 };
+        let b = &map.buildings[0].footprint;
+        let inside = [(b[0][0] + b[2][0]) / 2.0, (b[0][1] + b[2][1]) / 2.0];
+        let poses = [
+            Pose::new([inside[0], inside[1], 5.0], 0.0),    // inside a building
+            Pose::new([120.0, 120.0, 400.0], 1.0),          // above everything
+            Pose::new([120.0, 120.0, -3.0], 2.0),           // below the ground
+            Pose::new([-500.0, -500.0, 20.0], 0.7),         // outside the map
+            Pose::new([f64::NAN, 0.0, 10.0], 0.0),          // garbage in
+            Pose::new([10.0, 10.0, 10.0], f64::INFINITY),
+        ];
+        for p in &poses {
+            let img = r.render_image(p, &cam);
+            assert_eq!((img.width(), img.height()), (16, 12));
+        }
+        // From high above, the top rows are sky.
+        let img = r.render_image(&poses[1], &cam);
+        // Pixel (8, 0): focal 8 px, u = 0.5 / 8, v = 5.5 / 8, slope v / |(1, u)|.
+        let (u, v) = (0.5 / 8.0, 5.5 / 8.0);
+        assert_eq!(img.get_pixel(8, 0).0, to_u8(r.sky(v / (1.0f64 + u * u).sqrt())));
+        // Zero-sized cameras are clamped to 1x1.
+        let tiny = r.render_image(&poses[0], &CameraParams { width: 0, height: 0, hfov_deg: 90.0 });
+        assert_eq!((tiny.width(), tiny.height()), (1, 1));
     }
 
     #[test]
