@@ -216,7 +216,9 @@ impl Renderer {
             .collect();
         let (az, el) = (35f64.to_radians(), 50f64.to_radians());
         let sun = [el.cos() * az.cos(), el.cos() * az.sin(), el.sin()];
-        let fog_lut = (0..FOG_LUT_LEN).map(|i| (-(i as f64 * FOG_LUT_STEP) * FOG_DENSITY).exp() as f32).collect();
+        let fog_lut = (0..FOG_LUT_LEN)
+            .map(|i| if i + 1 == FOG_LUT_LEN { 0.0 } else { (-(i as f64 * FOG_LUT_STEP) * FOG_DENSITY).exp() as f32 })
+            .collect();
         Self {
             index,
             looks,
@@ -396,12 +398,9 @@ impl Renderer {
 
     #[inline]
     fn fog(&self, dist: f32) -> f32 {
-        let i = (dist * (1.0 / FOG_LUT_STEP as f32)) as usize;
-        if i < FOG_LUT_LEN {
-            self.fog_lut[i]
-        } else {
-            0.0
-        }
+        let i = (dist * (1.0 / FOG_LUT_STEP as f32)) as i32;
+        // The last entry is ~0 (fully fogged); clamp instead of branching.
+        self.fog_lut[(i.max(0) as usize).min(FOG_LUT_LEN - 1)]
     }
 
     #[inline]
@@ -413,6 +412,7 @@ impl Renderer {
 
     /// Colour of one pixel: surface colour, lit, then fogged towards the
     /// horizon colour by its 3D distance.
+    #[inline(always)]
     fn shade(&self, o: [f64; 3], dir: [f64; 2], k: f64, surf: Surface, cache: &mut Option<(usize, usize, u64, Facade)>) -> [u8; 3] {
         let (color, d) = match surf {
             Surface::Sky => return to_u8(self.sky(k)),
@@ -474,11 +474,12 @@ impl Renderer {
         // Facing the sun: bright; facing away: sky-lit only.
         let lit = (0.50 + 0.62 * ndots + 0.06 * nrm[1]) as f32;
         let bay = along / lk.spacing;
-        let fx = bay - bay.floor();
+        let bay_floor = fast_floor(bay);
+        let fx = bay - bay_floor;
         Facade {
             lit,
             in_bay: (fx - 0.5).abs() < 0.5 * lk.win_w,
-            bay: bay.floor() as i64 as u32,
+            bay: bay_floor as i64 as u32,
             inv_floor: 1.0 / lk.floor_height,
         }
     }
@@ -491,7 +492,7 @@ impl Renderer {
         let c = if storey < 1.0 {
             lk.ground_floor
         } else {
-            let fz = storey - storey.floor();
+            let fz = storey - fast_floor(storey);
             if f.in_bay && z < lk.height - 0.8 && (fz - 0.5).abs() < 0.5 * lk.win_h {
                 // Some windows are lit or reflect the sky: a stable hash of
                 // (building, storey, bay) picks which.
@@ -526,11 +527,23 @@ impl Renderer {
     }
 }
 
+/// `floor` without a libm call (the baseline x86-64 target has no SSE4.1
+/// rounding instruction). Exact for |x| < 2^52, which covers any map.
+#[inline(always)]
+fn fast_floor(x: f64) -> f64 {
+    let t = x as i64 as f64;
+    if t > x {
+        t - 1.0
+    } else {
+        t
+    }
+}
+
 #[inline]
 fn to_u8(c: [f32; 3]) -> [u8; 3] {
-    // Clamp first, then a plain truncating conversion (cheaper than the
-    // saturating `f32 as u8`, identical result on the clamped range).
-    c.map(|v| v.clamp(0.0, 255.0) as i32 as u8)
+    // Integer clamp after the conversion: much cheaper than `f32::clamp`
+    // (which checks its bounds and NaN), same result (NaN becomes 0).
+    c.map(|v| (v as i32).clamp(0, 255) as u8)
 }
 
 #[inline]
