@@ -1,0 +1,185 @@
+//! Checkpoints: a trainer's `VarMap`s -> safetensors (atomic), safetensors ->
+//! memory-mapped `VarBuilder` (same names), and the model directory's SHA-256.
+//!
+//! A model directory holds `config.json`, `tokenizer.json` and the weights:
+//! either one `model.safetensors` with every tensor (`text.*` T5 encoder,
+//! `transformer.*` denoiser, `vae.*` codec), or `model.safetensors` plus a
+//! separate `vae.safetensors` with the `vae.*` tensors (the trainer fits the
+//! VAE first and can keep its file untouched while the policy trains). Loading
+//! maps every `*.safetensors` weight file it finds, so both layouts load the
+//! same way.
+
+use std::collections::HashMap;
+use std::io::{Read, Write};
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+use sha2::{Digest, Sha256};
+
+use crate::error::ModelError;
+
+/// Weight file with every tensor (or all but the codec's).
+pub const MODEL_WEIGHTS: &str = "model.safetensors";
+/// Optional separate codec weight file.
+pub const VAE_WEIGHTS: &str = "vae.safetensors";
+/// Model config file.
+pub const CONFIG_FILE: &str = "config.json";
+/// Tokenizer file.
+pub const TOKENIZER_FILE: &str = "tokenizer.json";
+/// Name prefix of the text encoder's tensors.
+pub const TEXT_PREFIX: &str = "text";
+/// Name prefix of the denoiser's tensors.
+pub const TRANSFORMER_PREFIX: &str = "transformer";
+
+/// Writes `bytes` to `path` through a temp file in the same directory and a
+/// rename, so a reader never sees a half-written file.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), ModelError> {
+    let tmp = temp_path(path);
+    let result = (|| -> std::io::Result<()> {
+        let mut f = std::fs::File::create(&tmp)?;
+        f.write_all(bytes)?;
+        f.sync_all()?;
+        std::fs::rename(&tmp, path)
+    })();
+    result.map_err(|e| {
+        let _ = std::fs::remove_file(&tmp);
+        ModelError::file(path, e)
+    })
+}
+
+fn temp_path(path: &Path) -> PathBuf {
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    path.with_file_name(format!(".{name}.tmp-{}", std::process::id()))
+}
+
+/// Saves the variables of one or more `VarMap`s into one safetensors file,
+/// atomically, under their VarMap names. Fails on a name present in two maps.
+pub fn save_varmaps(path: &Path, varmaps: &[&VarMap]) -> Result<(), ModelError> {
+    let mut tensors: HashMap<String, Tensor> = HashMap::new();
+    for vm in varmaps {
+        let data = vm.data().lock().map_err(|_| ModelError::file(path, "a VarMap lock was poisoned"))?;
+        for (name, var) in data.iter() {
+            if tensors.insert(name.clone(), var.as_tensor().clone()).is_some() {
+                return Err(ModelError::file(path, format!("tensor {name} is in two VarMaps")));
+            }
+        }
+    }
+    save_tensors(path, &tensors)
+}
+
+/// Saves named tensors to a safetensors file atomically.
+pub fn save_tensors(path: &Path, tensors: &HashMap<String, Tensor>) -> Result<(), ModelError> {
+    let tmp = temp_path(path);
+    candle_core::safetensors::save(tensors, &tmp).map_err(|e| {
+        let _ = std::fs::remove_file(&tmp);
+        ModelError::file(path, e)
+    })?;
+    std::fs::rename(&tmp, path).map_err(|e| {
+        let _ = std::fs::remove_file(&tmp);
+        ModelError::file(path, e)
+    })
+}
+
+/// The weight files of a model directory: `model.safetensors` (required) and
+/// `vae.safetensors` when present.
+pub fn weight_files(dir: &Path) -> Result<Vec<PathBuf>, ModelError> {
+    let model = dir.join(MODEL_WEIGHTS);
+    if !model.is_file() {
+        return Err(ModelError::file(model, "missing (every model directory needs its weights)"));
+    }
+    let mut files = vec![model];
+    let vae = dir.join(VAE_WEIGHTS);
+    if vae.is_file() {
+        files.push(vae);
+    }
+    Ok(files)
+}
+
+/// Memory-maps weight files into a `VarBuilder` (f32).
+pub fn mmap_var_builder(files: &[PathBuf], device: &Device) -> Result<VarBuilder<'static>, ModelError> {
+    // SAFETY: the files are mapped read-only; model directories are immutable
+    // once written (the trainer writes new ones atomically, never in place).
+    unsafe { VarBuilder::from_mmaped_safetensors(files, DType::F32, device) }
+        .map_err(|e| ModelError::file(files.first().cloned().unwrap_or_default(), e))
+}
+
+/// SHA-256 over a model directory: for every regular file (recursively, in
+/// byte order of the relative path, hidden temp files skipped) its relative
+/// path, a NUL, its length (u64 LE) and its bytes. Identifies the model in the
+/// server's Info response and in reports.
+pub fn model_sha256(dir: &Path) -> Result<String, ModelError> {
+    let mut files = Vec::new();
+    collect_files(dir, dir, &mut files)?;
+    files.sort();
+    let mut hasher = Sha256::new();
+    let mut buf = vec![0u8; 1 << 20];
+    for rel in files {
+        let path = dir.join(&rel);
+        let mut f = std::fs::File::open(&path).map_err(|e| ModelError::file(&path, e))?;
+        let len = f.metadata().map_err(|e| ModelError::file(&path, e))?.len();
+        hasher.update(rel.as_bytes());
+        hasher.update([0u8]);
+        hasher.update(len.to_le_bytes());
+        loop {
+            let n = f.read(&mut buf).map_err(|e| ModelError::file(&path, e))?;
+            if n == 0 {
+                break;
+            }
+            hasher.update(&buf[..n]);
+        }
+    }
+    Ok(hex::encode(hasher.finalize()))
+}
+
+fn collect_files(root: &Path, dir: &Path, out: &mut Vec<String>) -> Result<(), ModelError> {
+    let entries = std::fs::read_dir(dir).map_err(|e| ModelError::file(dir, e))?;
+    for entry in entries {
+        let entry = entry.map_err(|e| ModelError::file(dir, e))?;
+        let path = entry.path();
+        let name = entry.file_name().to_string_lossy().into_owned();
+        if name.starts_with('.') {
+            continue;
+        }
+        let kind = entry.file_type().map_err(|e| ModelError::file(&path, e))?;
+        if kind.is_dir() {
+            collect_files(root, &path, out)?;
+        } else if kind.is_file() {
+            let rel = path.strip_prefix(root).map_err(|e| ModelError::file(&path, e))?;
+            out.push(rel.to_string_lossy().replace('\\', "/"));
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sha_changes_with_content_and_ignores_temp_files() {
+        let dir = tempfile::tempdir().unwrap();
+        write_atomic(&dir.path().join("a.json"), b"{}").unwrap();
+        let h1 = model_sha256(dir.path()).unwrap();
+        std::fs::write(dir.path().join(".a.json.tmp-1"), b"junk").unwrap();
+        assert_eq!(model_sha256(dir.path()).unwrap(), h1);
+        write_atomic(&dir.path().join("a.json"), b"{ }").unwrap();
+        assert_ne!(model_sha256(dir.path()).unwrap(), h1);
+        assert_eq!(h1.len(), 64);
+    }
+
+    #[test]
+    fn varmaps_save_and_load_with_the_same_names() {
+        let dir = tempfile::tempdir().unwrap();
+        let vm = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+        let w = vb.pp("x").get_with_hints((2, 3), "w", candle_nn::Init::Randn { mean: 0.0, stdev: 1.0 }).unwrap();
+        let path = dir.path().join(MODEL_WEIGHTS);
+        save_varmaps(&path, &[&vm]).unwrap();
+        let loaded = mmap_var_builder(&weight_files(dir.path()).unwrap(), &Device::Cpu).unwrap();
+        let back = loaded.pp("x").get((2, 3), "w").unwrap();
+        assert_eq!(w.to_vec2::<f32>().unwrap(), back.to_vec2::<f32>().unwrap());
+        // A name in two maps is refused.
+        assert!(save_varmaps(&path, &[&vm, &vm]).is_err());
+    }
+}

@@ -1,0 +1,431 @@
+//! `WorldFlyConfig`: the model directory's `config.json` (Hugging Face style:
+//! one flat JSON object, nested only for the text encoder and the codec).
+//!
+//! Every value of the paper's "Model hyperparameters" table is a named field:
+//!
+//! | paper | field | `paper` preset |
+//! |---|---|---|
+//! | H, W | `image_height`, `image_width` | 224 x 224 |
+//! | L_h | `history_length` | 3 |
+//! | K | `chunk_length` | 4 |
+//! | L_txt | `max_instruction_tokens` | 250 |
+//! | D_txt | `text_dim` | 4096 |
+//! | D_world | `d_world` | 2048 |
+//! | D_act | `d_act` | 512 |
+//! | N_layer | `num_layers` | 28 |
+//! | N | `coupling_every` | 5 |
+//! | m | `action_cache_size` | 4 |
+//! | alpha | `action_vote_decay` | 0.2 |
+//!
+//! plus the paper's 50 denoising steps (`denoising_steps`), lambda = 1
+//! (`lambda_action`), and the values the paper leaves open (heads, MLP
+//! ratio, patch size, tau embedding width, latent grid), each documented on
+//! its field. The action cache (m, alpha) is the paper's inference-time voting
+//! over overlapping action chunks (its "WorldFly-Long" variant); the values
+//! are stored for the client that runs that loop, the model itself does not
+//! use them.
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use crate::codec::ConvVaeConfig;
+use crate::error::ModelError;
+use crate::flow::ActionNormalizer;
+use crate::text::T5Config;
+use crate::transformer::{DualBranchConfig, Variant};
+
+/// Which frame codec the model uses, with its settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", content = "config")]
+pub enum CodecConfig {
+    /// The small convolutional VAE of `codec::conv_vae` (tiny and small presets).
+    #[serde(rename = "worldfly-conv-vae")]
+    ConvVae(ConvVaeConfig),
+    /// The LTX-Video VAE of the paper (its port is its own issue; this crate
+    /// only knows its latent geometry, so a `paper` model cannot be loaded yet).
+    #[serde(rename = "ltx-video-vae")]
+    LtxVideo {
+        /// 128 for LTX-Video.
+        latent_channels: usize,
+        /// 32 for LTX-Video (224 -> 7).
+        spatial_compression: usize,
+    },
+}
+
+impl CodecConfig {
+    /// `(C, h, w)` of one frame's latent for an `image_height x image_width` frame.
+    pub fn latent_shape(&self, image_height: usize, image_width: usize) -> (usize, usize, usize) {
+        match self {
+            CodecConfig::ConvVae(c) => {
+                let (h, w) = c.latent_size();
+                (c.latent_channels, h, w)
+            }
+            CodecConfig::LtxVideo { latent_channels, spatial_compression } => {
+                let f = (*spatial_compression).max(1);
+                (*latent_channels, image_height / f, image_width / f)
+            }
+        }
+    }
+
+    /// Stable codec name (as `FrameCodec::name`).
+    pub fn name(&self) -> &'static str {
+        match self {
+            CodecConfig::ConvVae(_) => crate::codec::CONV_VAE_NAME,
+            CodecConfig::LtxVideo { .. } => "ltx-video-vae",
+        }
+    }
+}
+
+fn default_model_type() -> String {
+    "worldfly".into()
+}
+
+/// The whole model's hyper-parameters (`config.json`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct WorldFlyConfig {
+    /// Always `"worldfly"` (HF `model_type`).
+    #[serde(default = "default_model_type")]
+    pub model_type: String,
+    /// Preset the config was made from (`tiny`, `small`, `paper`, or custom).
+    pub preset: String,
+    /// `worldfly` | `no-coupling` | `action-only`.
+    pub variant: Variant,
+    /// H: frames are resized to this before encoding (the internal resolution).
+    pub image_height: usize,
+    /// W.
+    pub image_width: usize,
+    /// L_h: history frames o_{t-2}, o_{t-1}, o_t.
+    pub history_length: usize,
+    /// K: actions and future frames per plan.
+    pub chunk_length: usize,
+    /// L_txt: longer instructions are truncated (EOS kept) and the response says so.
+    pub max_instruction_tokens: usize,
+    /// D_txt: the text encoder's output width (must equal `text.d_model`).
+    pub text_dim: usize,
+    /// D_world.
+    pub d_world: usize,
+    /// D_act.
+    pub d_act: usize,
+    /// N_layer: layers of each branch.
+    pub num_layers: usize,
+    /// N: a Dual-Branch Coupling Block at layers N, 2N, ... (1-based).
+    pub coupling_every: usize,
+    /// Attention heads of the world branch (paper: unspecified; 128-dim heads).
+    pub world_heads: usize,
+    /// Attention heads of the action branch (paper: unspecified; 64-dim heads).
+    pub act_heads: usize,
+    /// MLP hidden width / model width (paper: unspecified; 4 as DiT).
+    pub mlp_ratio: usize,
+    /// Spatial patch size over the latent grid (paper: unspecified).
+    pub patch_size: usize,
+    /// Sinusoidal tau embedding width before the per-branch MLP (DiT: 256).
+    pub time_embed_dim: usize,
+    /// C of one latent frame (must match the codec).
+    pub latent_channels: usize,
+    /// h of one latent frame.
+    pub latent_height: usize,
+    /// w of one latent frame.
+    pub latent_width: usize,
+    /// Action vector width (8, the OpenFly encoding).
+    pub action_dim: usize,
+    /// m: size of the action-chunk cache for voting (client side).
+    pub action_cache_size: usize,
+    /// alpha: decay of the voting weights of older cached chunks (client side).
+    pub action_vote_decay: f64,
+    /// Default Euler steps S when a request does not choose (paper: 50).
+    pub denoising_steps: usize,
+    /// lambda in L = L_W + lambda L_A (paper: 1).
+    pub lambda_action: f64,
+    /// Affine normalisation of centred action vectors (see `flow`).
+    #[serde(default)]
+    pub action_normalizer: ActionNormalizer,
+    /// Text encoder (T5, HF field names).
+    pub text: T5Config,
+    /// Frame codec.
+    pub codec: CodecConfig,
+}
+
+impl WorldFlyConfig {
+    /// Test preset: a whole Plan in well under a second on CPU. 32x32 frames,
+    /// 4 x 8 x 8 latents, patch 2: 16 tokens per frame, 112 world tokens.
+    pub fn tiny() -> Self {
+        let codec = ConvVaeConfig::tiny();
+        let text = T5Config::tiny();
+        Self {
+            model_type: default_model_type(),
+            preset: "tiny".into(),
+            variant: Variant::WorldFly,
+            image_height: codec.image_size[0],
+            image_width: codec.image_size[1],
+            history_length: 3,
+            chunk_length: 4,
+            max_instruction_tokens: 64,
+            text_dim: text.d_model,
+            d_world: 32,
+            d_act: 16,
+            num_layers: 2,
+            coupling_every: 2,
+            world_heads: 2,
+            act_heads: 2,
+            mlp_ratio: 2,
+            patch_size: 2,
+            time_embed_dim: 32,
+            latent_channels: codec.latent_channels,
+            latent_height: codec.latent_size().0,
+            latent_width: codec.latent_size().1,
+            action_dim: worldfly_proto::action::ACTION_DIM,
+            action_cache_size: 4,
+            action_vote_decay: 0.2,
+            denoising_steps: 50,
+            lambda_action: 1.0,
+            action_normalizer: ActionNormalizer::from_table(),
+            text,
+            codec: CodecConfig::ConvVae(codec),
+        }
+    }
+
+    /// The bundled default: 64x64 internal resolution (frames resized on
+    /// input), 8 x 8 x 8 latents, patch 2: 16 tokens per frame, 112 world
+    /// tokens; D_world 256 (4 heads of 64), D_act 128 (2 heads of 64),
+    /// 10 layers with a coupling block every 5 (the paper's N, two couplings),
+    /// T5 small (128-dim) trained from scratch. Sized for ~2 h of training on
+    /// 2 cores and ~0.2-0.3 s per 10-step plan (see the README's bench).
+    pub fn small() -> Self {
+        let codec = ConvVaeConfig::small();
+        let text = T5Config::small();
+        Self {
+            model_type: default_model_type(),
+            preset: "small".into(),
+            variant: Variant::WorldFly,
+            image_height: codec.image_size[0],
+            image_width: codec.image_size[1],
+            history_length: 3,
+            chunk_length: 4,
+            max_instruction_tokens: 250,
+            text_dim: text.d_model,
+            d_world: 256,
+            d_act: 128,
+            num_layers: 10,
+            coupling_every: 5,
+            world_heads: 4,
+            act_heads: 2,
+            mlp_ratio: 4,
+            patch_size: 2,
+            time_embed_dim: 128,
+            latent_channels: codec.latent_channels,
+            latent_height: codec.latent_size().0,
+            latent_width: codec.latent_size().1,
+            action_dim: worldfly_proto::action::ACTION_DIM,
+            action_cache_size: 4,
+            action_vote_decay: 0.2,
+            denoising_steps: 50,
+            lambda_action: 1.0,
+            action_normalizer: ActionNormalizer::from_table(),
+            text,
+            codec: CodecConfig::ConvVae(codec),
+        }
+    }
+
+    /// The paper's model: 224x224, LTX-Video latents 128 x 7 x 7 (patch 1: 49
+    /// tokens per frame, 343 world tokens), T5 v1.1 XXL (4096-dim, 250
+    /// tokens), D_world 2048 (16 heads), D_act 512 (8 heads), 28 layers,
+    /// coupling every 5.
+    pub fn paper() -> Self {
+        let text = T5Config::v1_1_xxl();
+        let codec = CodecConfig::LtxVideo { latent_channels: 128, spatial_compression: 32 };
+        Self {
+            model_type: default_model_type(),
+            preset: "paper".into(),
+            variant: Variant::WorldFly,
+            image_height: 224,
+            image_width: 224,
+            history_length: 3,
+            chunk_length: 4,
+            max_instruction_tokens: 250,
+            text_dim: text.d_model,
+            d_world: 2048,
+            d_act: 512,
+            num_layers: 28,
+            coupling_every: 5,
+            world_heads: 16,
+            act_heads: 8,
+            mlp_ratio: 4,
+            patch_size: 1,
+            time_embed_dim: 256,
+            latent_channels: 128,
+            latent_height: 7,
+            latent_width: 7,
+            action_dim: worldfly_proto::action::ACTION_DIM,
+            action_cache_size: 4,
+            action_vote_decay: 0.2,
+            denoising_steps: 50,
+            lambda_action: 1.0,
+            action_normalizer: ActionNormalizer::from_table(),
+            text,
+            codec,
+        }
+    }
+
+    /// A preset by name.
+    pub fn preset(name: &str) -> Result<Self, ModelError> {
+        match name {
+            "tiny" => Ok(Self::tiny()),
+            "small" => Ok(Self::small()),
+            "paper" => Ok(Self::paper()),
+            other => Err(ModelError::config("preset", format!("unknown preset {other:?} (tiny, small, paper)"))),
+        }
+    }
+
+    /// The same config with another variant.
+    pub fn with_variant(mut self, variant: Variant) -> Self {
+        self.variant = variant;
+        self
+    }
+
+    /// The denoiser's shape.
+    pub fn dual_branch(&self) -> DualBranchConfig {
+        DualBranchConfig {
+            variant: self.variant,
+            history_length: self.history_length,
+            chunk_length: self.chunk_length,
+            latent_channels: self.latent_channels,
+            latent_height: self.latent_height,
+            latent_width: self.latent_width,
+            patch_size: self.patch_size,
+            text_dim: self.text_dim,
+            d_world: self.d_world,
+            d_act: self.d_act,
+            world_heads: self.world_heads,
+            act_heads: self.act_heads,
+            num_layers: self.num_layers,
+            coupling_every: self.coupling_every,
+            mlp_ratio: self.mlp_ratio,
+            time_embed_dim: self.time_embed_dim,
+            action_dim: self.action_dim,
+        }
+    }
+
+    /// Checks every cross-field constraint, naming the field at fault.
+    pub fn validate(&self) -> Result<(), ModelError> {
+        if self.model_type != "worldfly" {
+            return Err(ModelError::config("model_type", format!("expected \"worldfly\", got {:?}", self.model_type)));
+        }
+        if self.action_dim != worldfly_proto::action::ACTION_DIM {
+            return Err(ModelError::config(
+                "action_dim",
+                format!("must be {} (the action table), got {}", worldfly_proto::action::ACTION_DIM, self.action_dim),
+            ));
+        }
+        if self.text_dim != self.text.d_model {
+            return Err(ModelError::config(
+                "text_dim",
+                format!("{} differs from text.d_model {}", self.text_dim, self.text.d_model),
+            ));
+        }
+        if self.max_instruction_tokens < 2 {
+            return Err(ModelError::config("max_instruction_tokens", "must be at least 2 (a piece and the EOS)"));
+        }
+        if self.denoising_steps == 0 {
+            return Err(ModelError::config("denoising_steps", "must be at least 1"));
+        }
+        if !self.lambda_action.is_finite() || self.lambda_action < 0.0 {
+            return Err(ModelError::config("lambda_action", "must be finite and >= 0"));
+        }
+        if self.image_height == 0 || self.image_width == 0 {
+            return Err(ModelError::config("image_height", "image size must be positive"));
+        }
+        if let CodecConfig::ConvVae(c) = &self.codec {
+            c.validate().map_err(|e| ModelError::config("codec", e.to_string()))?;
+            if c.image_size != [self.image_height, self.image_width] {
+                return Err(ModelError::config(
+                    "codec",
+                    format!(
+                        "codec image_size {:?} differs from image_height x image_width {}x{}",
+                        c.image_size, self.image_height, self.image_width
+                    ),
+                ));
+            }
+        }
+        let shape = self.codec.latent_shape(self.image_height, self.image_width);
+        if shape != (self.latent_channels, self.latent_height, self.latent_width) {
+            return Err(ModelError::config(
+                "latent_channels",
+                format!(
+                    "latent C x h x w {}x{}x{} differs from the codec's {}x{}x{}",
+                    self.latent_channels, self.latent_height, self.latent_width, shape.0, shape.1, shape.2
+                ),
+            ));
+        }
+        for (d, s) in self.action_normalizer.scale.iter().enumerate() {
+            if !(s.is_finite() && *s > 0.0) {
+                return Err(ModelError::config("action_normalizer", format!("scale[{d}] = {s} must be positive")));
+            }
+        }
+        self.dual_branch().validate()
+    }
+
+    /// Reads and validates a `config.json`.
+    pub fn from_file(path: &Path) -> Result<Self, ModelError> {
+        let bytes = std::fs::read(path).map_err(|e| ModelError::file(path, e))?;
+        let cfg: Self = serde_json::from_slice(&bytes).map_err(|e| ModelError::file(path, e))?;
+        cfg.validate().map_err(|e| ModelError::file(path, e))?;
+        Ok(cfg)
+    }
+
+    /// Writes `config.json` (pretty, atomically: temp file then rename).
+    pub fn save(&self, path: &Path) -> Result<(), ModelError> {
+        let json = serde_json::to_vec_pretty(self).map_err(|e| ModelError::file(path, e))?;
+        crate::checkpoint::write_atomic(path, &json)
+    }
+
+    /// Parameters per part: (text encoder, world branch, action branch).
+    pub fn parameter_counts(&self) -> (usize, usize, usize) {
+        let db = self.dual_branch();
+        (self.text.num_parameters(), db.world_params(), db.action_params())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_validate_and_round_trip_through_json() {
+        for name in ["tiny", "small", "paper"] {
+            let cfg = WorldFlyConfig::preset(name).unwrap();
+            cfg.validate().unwrap();
+            let json = serde_json::to_string_pretty(&cfg).unwrap();
+            let back: WorldFlyConfig = serde_json::from_str(&json).unwrap();
+            assert_eq!(back, cfg, "{name}");
+        }
+        let json = serde_json::to_value(WorldFlyConfig::tiny().with_variant(Variant::NoCoupling)).unwrap();
+        assert_eq!(json["variant"], "no-coupling");
+        assert_eq!(json["codec"]["kind"], "worldfly-conv-vae");
+    }
+
+    #[test]
+    fn paper_preset_has_the_table_values() {
+        let p = WorldFlyConfig::paper();
+        assert_eq!((p.image_height, p.image_width, p.history_length, p.chunk_length), (224, 224, 3, 4));
+        assert_eq!((p.max_instruction_tokens, p.text_dim), (250, 4096));
+        assert_eq!((p.d_world, p.d_act, p.num_layers, p.coupling_every), (2048, 512, 28, 5));
+        assert_eq!((p.action_cache_size, p.action_vote_decay), (4, 0.2));
+        assert_eq!((p.denoising_steps, p.lambda_action), (50, 1.0));
+        assert_eq!(p.dual_branch().world_tokens(), 7 * 49);
+        assert_eq!(WorldFlyConfig::small().dual_branch().world_tokens(), 112);
+    }
+
+    #[test]
+    fn inconsistent_fields_are_named() {
+        let mut cfg = WorldFlyConfig::tiny();
+        cfg.text_dim += 1;
+        assert!(matches!(cfg.validate(), Err(ModelError::Config { field: "text_dim", .. })));
+        let mut cfg = WorldFlyConfig::tiny();
+        cfg.patch_size = 3;
+        assert!(matches!(cfg.validate(), Err(ModelError::Config { field: "patch_size", .. })));
+        let mut cfg = WorldFlyConfig::tiny();
+        cfg.latent_channels = 5;
+        assert!(matches!(cfg.validate(), Err(ModelError::Config { field: "latent_channels", .. })));
+    }
+}

@@ -1,0 +1,272 @@
+//! Flow matching with aligned noising (paper, "Flow Matching with Aligned
+//! Noising" and "Training Objective").
+//!
+//! * One tau per sample, shared by both branches (same signal-to-noise ratio
+//!   for frames and actions). Sampled uniformly in [0, 1] (the paper does not
+//!   say; uniform is the plain rectified-flow choice).
+//! * `x_tau = (1 - tau) x + tau eps`; both heads predict the constant velocity
+//!   `eps - x`; history latents stay clean.
+//! * `L_W` is over the future latents only, `L_A` over the K actions;
+//!   `L = L_W + lambda L_A`. Both are *mean* squared errors per element (the
+//!   paper writes sums of squared norms; means keep lambda = 1 meaningful when
+//!   a latent frame has hundreds of elements and an action has eight).
+//! * Sampling integrates `dx/dtau = v` with Euler from tau = 1 to 0 in S
+//!   equal steps, both branches together, history clean.
+//!
+//! **Actions.** Training targets are [`Primitive::centred_vector`] (code + 0.5:
+//! the middle of the floor cell, so the paper's floor decoding tolerates +-0.5
+//! per component), then a per-dimension affine map to [-1, 1] over the
+//! table's range ([`ActionNormalizer`]), so every component has the same scale
+//! as the unit-variance noise. Sampled actions are mapped back before
+//! `decode_action` (floor + table match, else an invalid Stop).
+
+use candle_core::{DType, Device, Result, Tensor};
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+use serde::{Deserialize, Serialize};
+use worldfly_proto::action::{decode_action, DecodedAction, Primitive, ACTION_DIM};
+
+use crate::transformer::{DualBranchTransformer, Exec, HistoryContext, TextContext};
+
+/// Per-dimension affine map between centred action vectors and the
+/// normalised space the action branch works in: `n = (v - offset) / scale`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ActionNormalizer {
+    pub offset: [f32; ACTION_DIM],
+    pub scale: [f32; ACTION_DIM],
+}
+
+impl Default for ActionNormalizer {
+    fn default() -> Self {
+        Self::from_table()
+    }
+}
+
+impl ActionNormalizer {
+    /// Maps the range of the table's centred vectors onto [-1, 1] per dimension
+    /// (e.g. component 1 spans 0.5 ..= 9.5: offset 5, scale 4.5).
+    pub fn from_table() -> Self {
+        let mut lo = [f32::INFINITY; ACTION_DIM];
+        let mut hi = [f32::NEG_INFINITY; ACTION_DIM];
+        for p in Primitive::ALL {
+            for (d, v) in p.centred_vector().iter().enumerate() {
+                lo[d] = lo[d].min(*v);
+                hi[d] = hi[d].max(*v);
+            }
+        }
+        let mut offset = [0.0; ACTION_DIM];
+        let mut scale = [1.0; ACTION_DIM];
+        for d in 0..ACTION_DIM {
+            offset[d] = 0.5 * (lo[d] + hi[d]);
+            scale[d] = (0.5 * (hi[d] - lo[d])).max(0.5);
+        }
+        Self { offset, scale }
+    }
+
+    /// Action-space vector -> normalised.
+    pub fn normalise(&self, v: &[f32; ACTION_DIM]) -> [f32; ACTION_DIM] {
+        std::array::from_fn(|d| (v[d] - self.offset[d]) / self.scale[d])
+    }
+
+    /// Normalised -> action-space vector.
+    pub fn denormalise(&self, n: &[f32; ACTION_DIM]) -> [f32; ACTION_DIM] {
+        std::array::from_fn(|d| n[d] * self.scale[d] + self.offset[d])
+    }
+
+    /// The normalised training target of a primitive.
+    pub fn target(&self, p: Primitive) -> [f32; ACTION_DIM] {
+        self.normalise(&p.centred_vector())
+    }
+
+    /// `[B, K]` primitives -> `[B, K, 8]` normalised targets on `device`.
+    pub fn targets_tensor(&self, chunks: &[Vec<Primitive>], device: &Device) -> Result<Tensor> {
+        let b = chunks.len();
+        let k = chunks.first().map(|c| c.len()).unwrap_or(0);
+        let mut data = Vec::with_capacity(b * k * ACTION_DIM);
+        for chunk in chunks {
+            if chunk.len() != k {
+                return Err(candle_core::Error::Msg("action chunks of different lengths".into()));
+            }
+            for p in chunk {
+                data.extend_from_slice(&self.target(*p));
+            }
+        }
+        Tensor::from_vec(data, (b, k, ACTION_DIM), device)
+    }
+}
+
+/// The clean data of a training batch (all on one device).
+#[derive(Debug, Clone)]
+pub struct FlowTargets {
+    /// `[B, L_h, C, h, w]` clean history latents (normalised by the codec).
+    pub history: Tensor,
+    /// `[B, K, C, h, w]` clean future latents (`None` for `action-only`).
+    pub future: Option<Tensor>,
+    /// `[B, K, 8]` normalised actions ([`ActionNormalizer::targets_tensor`]).
+    pub actions: Tensor,
+}
+
+/// The random draws of one training step.
+#[derive(Debug, Clone)]
+pub struct FlowNoise {
+    /// `[B]` in [0, 1].
+    pub tau: Tensor,
+    /// `[B, K, C, h, w]` (None when there is no future).
+    pub world: Option<Tensor>,
+    /// `[B, K, 8]`.
+    pub action: Tensor,
+}
+
+/// Standard normal noise drawn on the CPU from a seeded ChaCha8 stream, so the
+/// same seed gives the same tensor on every machine and device.
+pub fn seeded_normal(rng: &mut ChaCha8Rng, shape: &[usize], device: &Device) -> Result<Tensor> {
+    let n: usize = shape.iter().product();
+    let data: Vec<f32> = (0..n).map(|_| rng.sample::<f32, _>(StandardNormal)).collect();
+    Tensor::from_vec(data, shape, &Device::Cpu)?.to_device(device)
+}
+
+impl FlowNoise {
+    /// Draws tau ~ U[0, 1] per sample and Gaussian noise for both targets.
+    pub fn sample(targets: &FlowTargets, rng: &mut ChaCha8Rng) -> Result<Self> {
+        let device = targets.actions.device();
+        let b = targets.actions.dim(0)?;
+        let taus: Vec<f32> = (0..b).map(|_| rng.random::<f32>()).collect();
+        let tau = Tensor::from_vec(taus, b, &Device::Cpu)?.to_device(device)?;
+        let world = match &targets.future {
+            Some(f) => Some(seeded_normal(rng, f.dims(), device)?),
+            None => None,
+        };
+        let action = seeded_normal(rng, targets.actions.dims(), device)?;
+        Ok(Self { tau, world, action })
+    }
+}
+
+/// The loss terms of one step (scalars).
+#[derive(Debug, Clone)]
+pub struct FlowLoss {
+    /// `L_W + lambda L_A`: call `backward()` on this.
+    pub total: Tensor,
+    /// `L_W` (None for `action-only`).
+    pub world: Option<Tensor>,
+    /// `L_A`.
+    pub action: Tensor,
+}
+
+/// `x_tau = (1 - tau) x + tau eps` with `tau` `[B]` broadcast over the rest.
+pub fn interpolate(x: &Tensor, eps: &Tensor, tau: &Tensor) -> Result<Tensor> {
+    let mut shape = vec![tau.dim(0)?];
+    shape.extend(std::iter::repeat_n(1, x.rank() - 1));
+    let t = tau.reshape(shape)?;
+    x.broadcast_mul(&(1.0 - &t)?)?.broadcast_add(&eps.broadcast_mul(&t)?)
+}
+
+/// The flow-matching loss for one batch. `text` must come from
+/// [`DualBranchTransformer::prepare_text`] on the (differentiable) text
+/// encoder output so its gradient reaches the encoder.
+pub fn flow_matching_loss(
+    model: &DualBranchTransformer,
+    text: &TextContext,
+    targets: &FlowTargets,
+    noise: &FlowNoise,
+    lambda_action: f64,
+) -> Result<FlowLoss> {
+    let history = model.prepare_history(&targets.history)?;
+    let noisy_future = match (&targets.future, &noise.world) {
+        (Some(x), Some(eps)) => Some(interpolate(x, eps, &noise.tau)?),
+        _ => None,
+    };
+    let noisy_actions = interpolate(&targets.actions, &noise.action, &noise.tau)?;
+    let v = model.forward(&history, text, noisy_future.as_ref(), &noisy_actions, &noise.tau, Exec::Train)?;
+    let action = (v.action - (&noise.action - &targets.actions)?)?.sqr()?.mean_all()?;
+    let world = match (v.world, &targets.future, &noise.world) {
+        (Some(vw), Some(x), Some(eps)) => Some((vw - (eps - x)?)?.sqr()?.mean_all()?),
+        _ => None,
+    };
+    let total = match &world {
+        Some(w) => (w + (&action * lambda_action)?)?,
+        None => (&action * lambda_action)?,
+    };
+    Ok(FlowLoss { total, world, action })
+}
+
+/// Result of [`euler_sample`].
+#[derive(Debug, Clone)]
+pub struct Sample {
+    /// `[B, K, C, h, w]` denoised future latents (None for `action-only`).
+    pub future: Option<Tensor>,
+    /// `[B, K, 8]` denoised normalised actions.
+    pub actions: Tensor,
+}
+
+/// Euler integration from tau = 1 (the given noise) to tau = 0 in `steps`
+/// equal steps: `x <- x - (1/S) v(x, tau)`, both branches together.
+pub fn euler_sample(
+    model: &DualBranchTransformer,
+    history: &HistoryContext,
+    text: &TextContext,
+    world_noise: Option<Tensor>,
+    action_noise: Tensor,
+    steps: usize,
+    exec: Exec,
+) -> Result<Sample> {
+    if steps == 0 {
+        return Err(candle_core::Error::Msg("denoising steps must be at least 1".into()));
+    }
+    let b = action_noise.dim(0)?;
+    let device = action_noise.device().clone();
+    let dt = 1.0 / steps as f64;
+    let mut future = world_noise;
+    let mut actions = action_noise;
+    for i in 0..steps {
+        let tau_value = 1.0 - i as f64 * dt;
+        let tau = Tensor::full(tau_value as f32, b, &device)?;
+        let v = model.forward(history, text, future.as_ref(), &actions, &tau, exec)?;
+        actions = (actions - (v.action * dt)?)?;
+        future = match (future, v.world) {
+            (Some(f), Some(vw)) => Some((f - (vw * dt)?)?),
+            (f, _) => f,
+        };
+    }
+    Ok(Sample { future, actions })
+}
+
+/// One decoded action of a plan.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PlannedAction {
+    /// The un-normalised continuous vector (what floor decoding reads).
+    pub vector: [f32; ACTION_DIM],
+    /// Floor + table match; an unmatched vector is an invalid Stop.
+    pub decoded: DecodedAction,
+}
+
+/// Un-normalises `[B, K, 8]` sampled actions and decodes every vector.
+pub fn decode_actions(actions: &Tensor, norm: &ActionNormalizer) -> Result<Vec<Vec<PlannedAction>>> {
+    let rows = actions.to_dtype(DType::F32)?.to_device(&Device::Cpu)?.to_vec3::<f32>()?;
+    Ok(rows
+        .into_iter()
+        .map(|chunk| {
+            chunk
+                .into_iter()
+                .map(|n| {
+                    let mut a = [0f32; ACTION_DIM];
+                    for (slot, x) in a.iter_mut().zip(n.iter()) {
+                        *slot = *x;
+                    }
+                    let vector = norm.denormalise(&a);
+                    PlannedAction { vector, decoded: decode_action(&vector) }
+                })
+                .collect()
+        })
+        .collect())
+}
+
+/// Fraction of decoded actions that matched no table row (counted as invalid Stops).
+pub fn invalid_rate(plans: &[Vec<PlannedAction>]) -> f64 {
+    let total: usize = plans.iter().map(|p| p.len()).sum();
+    if total == 0 {
+        return 0.0;
+    }
+    let invalid = plans.iter().flatten().filter(|a| !a.decoded.valid).count();
+    invalid as f64 / total as f64
+}

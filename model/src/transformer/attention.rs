@@ -1,0 +1,204 @@
+//! Attention, norms and linear layers of the denoiser.
+//!
+//! Two execution paths share every weight:
+//! * [`Exec::Train`] uses only ops with a backward pass in candle 0.11
+//!   (`ops::softmax`, a composed layer norm): the fused kernels carry no
+//!   gradient (toolchain notes) and would silently freeze upstream weights.
+//! * [`Exec::Infer`] uses the fused `softmax_last_dim` and `layer_norm`
+//!   kernels. A test checks both paths agree within 1e-5.
+
+use candle_core::{DType, Device, Module, Result, Tensor, D};
+use candle_nn::{Init, Linear, VarBuilder};
+
+/// Which implementation of the non-matmul ops to run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Exec {
+    /// Differentiable composed ops (training, gradient tests).
+    Train,
+    /// Fused kernels without backward (inference; faster).
+    Infer,
+}
+
+/// Standard deviation of the normal init of every weight matrix (the GPT-2 /
+/// DiT value). Not zero anywhere: DiT's zero-initialised adaLN gates and output
+/// layer would leave upstream weights with an exactly zero gradient at step one,
+/// which is the failure our gradient test must be able to detect.
+pub const INIT_STD: f64 = 0.02;
+
+/// A linear layer with N(0, 0.02) weights and zero bias, named
+/// `{prefix}.weight` / `{prefix}.bias` like candle-nn's.
+pub fn linear(in_dim: usize, out_dim: usize, bias: bool, vb: VarBuilder) -> Result<Linear> {
+    let weight = vb.get_with_hints((out_dim, in_dim), "weight", Init::Randn { mean: 0.0, stdev: INIT_STD })?;
+    let bias = if bias { Some(vb.get_with_hints(out_dim, "bias", Init::Const(0.0))?) } else { None };
+    Ok(Linear::new(weight, bias))
+}
+
+/// A learned table (position embeddings), N(0, 0.02).
+pub fn table(rows: usize, width: usize, name: &str, vb: &VarBuilder) -> Result<Tensor> {
+    vb.get_with_hints((rows, width), name, Init::Randn { mean: 0.0, stdev: INIT_STD })
+}
+
+/// Layer norm without learned affine (adaLN supplies scale and shift; where
+/// there is no modulation the following projection absorbs them).
+#[derive(Debug, Clone)]
+pub struct PlainNorm {
+    ones: Tensor,
+    zeros: Tensor,
+    eps: f64,
+}
+
+impl PlainNorm {
+    pub fn new(width: usize, device: &Device) -> Result<Self> {
+        Ok(Self {
+            ones: Tensor::ones(width, DType::F32, device)?,
+            zeros: Tensor::zeros(width, DType::F32, device)?,
+            eps: 1e-6,
+        })
+    }
+
+    pub fn forward(&self, x: &Tensor, exec: Exec) -> Result<Tensor> {
+        match exec {
+            Exec::Infer if x.is_contiguous() => candle_nn::ops::layer_norm(x, &self.ones, &self.zeros, self.eps as f32),
+            _ => {
+                let mean = x.mean_keepdim(D::Minus1)?;
+                let centred = x.broadcast_sub(&mean)?;
+                let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
+                centred.broadcast_div(&(var + self.eps)?.sqrt()?)
+            }
+        }
+    }
+}
+
+/// Softmax over the last dim on the chosen path.
+pub fn softmax(x: &Tensor, exec: Exec) -> Result<Tensor> {
+    match exec {
+        Exec::Train => candle_nn::ops::softmax(x, D::Minus1),
+        Exec::Infer => candle_nn::ops::softmax_last_dim(x),
+    }
+}
+
+/// `[B, N, H*hd]` -> contiguous `[B, H, N, hd]`.
+fn split_heads(x: &Tensor, heads: usize) -> Result<Tensor> {
+    let (b, n, d) = x.dims3()?;
+    x.reshape((b, n, heads, d / heads))?.transpose(1, 2)?.contiguous()
+}
+
+/// Scaled dot-product attention on `[B, H, N, hd]` tensors, queries already
+/// scaled by 1/sqrt(hd). `bias` (`[B, 1, 1, Nk]`, 0 or -1e9) masks padded keys.
+/// Returns `[B, Nq, H*hd]`.
+pub fn attend(q: &Tensor, k: &Tensor, v: &Tensor, bias: Option<&Tensor>, exec: Exec) -> Result<Tensor> {
+    let (b, h, nq, hd) = q.dims4()?;
+    let scores = q.matmul(&k.t()?)?;
+    let scores = match bias {
+        Some(bias) => scores.broadcast_add(bias)?,
+        None => scores,
+    };
+    let probs = softmax(&scores, exec)?;
+    probs.matmul(v)?.transpose(1, 2)?.reshape((b, nq, h * hd))
+}
+
+/// Multi-head self-attention with one fused QKV projection.
+#[derive(Debug, Clone)]
+pub struct SelfAttention {
+    qkv: Linear,
+    out: Linear,
+    heads: usize,
+    scale: f64,
+}
+
+impl SelfAttention {
+    pub fn new(width: usize, heads: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            qkv: linear(width, 3 * width, true, vb.pp("qkv"))?,
+            out: linear(width, width, true, vb.pp("out"))?,
+            heads,
+            scale: 1.0 / ((width / heads) as f64).sqrt(),
+        })
+    }
+
+    /// `x`: `[B, N, D]` (already normalised and modulated).
+    pub fn forward(&self, x: &Tensor, exec: Exec) -> Result<Tensor> {
+        let (b, n, d) = x.dims3()?;
+        let h = self.heads;
+        // One matmul for Q, K and V, then one copy into head-major layout.
+        let qkv = self.qkv.forward(x)?.reshape((b, n, 3, h, d / h))?.permute((2, 0, 3, 1, 4))?.contiguous()?;
+        let q = (qkv.get(0)? * self.scale)?;
+        let k = qkv.get(1)?;
+        let v = qkv.get(2)?;
+        self.out.forward(&attend(&q, &k, &v, None, exec)?)
+    }
+}
+
+/// Keys and values of a cross-attention, already split into heads
+/// (`[B, H, Nk, hd]` each). Computed once per request for the instruction.
+#[derive(Debug, Clone)]
+pub struct KeyValues {
+    pub k: Tensor,
+    pub v: Tensor,
+}
+
+/// Multi-head cross-attention: queries from this branch (width `width`), keys
+/// and values projected from a source of width `source_width` (the text
+/// encoder's D_txt, or the other branch's width in a coupling block) straight
+/// to this branch's attention width: no extra projection layer, as the paper's
+/// "Asymmetric Hidden Dimensions" paragraph says.
+#[derive(Debug, Clone)]
+pub struct CrossAttention {
+    q: Linear,
+    kv: Linear,
+    out: Linear,
+    heads: usize,
+    scale: f64,
+}
+
+impl CrossAttention {
+    pub fn new(width: usize, source_width: usize, heads: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            q: linear(width, width, true, vb.pp("q"))?,
+            kv: linear(source_width, 2 * width, true, vb.pp("kv"))?,
+            out: linear(width, width, true, vb.pp("out"))?,
+            heads,
+            scale: 1.0 / ((width / heads) as f64).sqrt(),
+        })
+    }
+
+    /// Projects the source `[B, Nk, source_width]` to per-head keys and values.
+    pub fn key_values(&self, source: &Tensor) -> Result<KeyValues> {
+        let (b, n, _) = source.dims3()?;
+        let h = self.heads;
+        let kv = self.kv.forward(source)?;
+        let width = kv.dim(2)? / 2;
+        let kv = kv.reshape((b, n, 2, h, width / h))?.permute((2, 0, 3, 1, 4))?.contiguous()?;
+        Ok(KeyValues { k: kv.get(0)?, v: kv.get(1)? })
+    }
+
+    /// `x`: `[B, Nq, D]` (normalised); returns `[B, Nq, D]`.
+    pub fn forward(&self, x: &Tensor, kv: &KeyValues, bias: Option<&Tensor>, exec: Exec) -> Result<Tensor> {
+        let q = (split_heads(&self.q.forward(x)?, self.heads)? * self.scale)?;
+        // Batch rows of `kv` may be shared (1) or per sample (B).
+        let (k, v) = if kv.k.dim(0)? == q.dim(0)? {
+            (kv.k.clone(), kv.v.clone())
+        } else {
+            let shape = (q.dim(0)?, kv.k.dim(1)?, kv.k.dim(2)?, kv.k.dim(3)?);
+            (kv.k.broadcast_as(shape)?.contiguous()?, kv.v.broadcast_as(shape)?.contiguous()?)
+        };
+        self.out.forward(&attend(&q, &k, &v, bias, exec)?)
+    }
+}
+
+/// Two-layer GELU MLP (tanh approximation, as DiT).
+#[derive(Debug, Clone)]
+pub struct Mlp {
+    fc1: Linear,
+    fc2: Linear,
+}
+
+impl Mlp {
+    pub fn new(width: usize, hidden: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self { fc1: linear(width, hidden, true, vb.pp("fc1"))?, fc2: linear(hidden, width, true, vb.pp("fc2"))? })
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.fc2.forward(&self.fc1.forward(x)?.gelu()?)
+    }
+}

@@ -1,0 +1,235 @@
+//! The dual-branch denoiser and the flow-matching loss/sampler on the `tiny` preset.
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{Optimizer, VarBuilder, VarMap};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use worldfly_model::flow::{
+    decode_actions, euler_sample, flow_matching_loss, seeded_normal, ActionNormalizer, FlowNoise, FlowTargets,
+};
+use worldfly_model::text::{T5TextEncoder, TokenizedInstruction};
+use worldfly_model::transformer::{DualBranchTransformer, Exec, Variant};
+use worldfly_model::WorldFlyConfig;
+use worldfly_proto::action::Primitive;
+
+fn env_or(name: &str, default: f64) -> f64 {
+    std::env::var(name).ok().and_then(|v| v.parse().ok()).unwrap_or(default)
+}
+const VARIANTS: [Variant; 3] = [Variant::WorldFly, Variant::NoCoupling, Variant::ActionOnly];
+
+fn targets(cfg: &WorldFlyConfig, b: usize, seed: u64) -> FlowTargets {
+    let dev = Device::Cpu;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let (c, h, w) = (cfg.latent_channels, cfg.latent_height, cfg.latent_width);
+    let history = seeded_normal(&mut rng, &[b, cfg.history_length, c, h, w], &dev).unwrap();
+    let future = cfg
+        .variant
+        .has_world_branch()
+        .then(|| seeded_normal(&mut rng, &[b, cfg.chunk_length, c, h, w], &dev).unwrap());
+    let chunks: Vec<Vec<Primitive>> = (0..b)
+        .map(|i| (0..cfg.chunk_length).map(|j| Primitive::ALL[(i * 3 + j) % 10]).collect())
+        .collect();
+    let actions = ActionNormalizer::from_table().targets_tensor(&chunks, &dev).unwrap();
+    FlowTargets { history, future, actions }
+}
+
+/// Token ids for a batch with different lengths, so the mask matters.
+fn text_batch(cfg: &WorldFlyConfig, b: usize) -> (Tensor, Tensor) {
+    let batch: Vec<TokenizedInstruction> = (0..b)
+        .map(|i| TokenizedInstruction {
+            ids: (0..(3 + 2 * i) as u32).map(|t| 3 + (t * 7 + i as u32) % (cfg.text.vocab_size as u32 - 3)).collect(),
+            truncated: false,
+            original_len: 3 + 2 * i,
+        })
+        .collect();
+    worldfly_model::text::pad_batch(&batch, 0, &Device::Cpu).unwrap()
+}
+
+#[test]
+fn every_variable_of_every_variant_gets_a_finite_nonzero_gradient() {
+    for variant in VARIANTS {
+        let cfg = WorldFlyConfig::tiny().with_variant(variant);
+        let vm = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+        let text_encoder = T5TextEncoder::new(&cfg.text, vb.pp("text")).unwrap();
+        let model = DualBranchTransformer::new(&cfg.dual_branch(), vb.pp("transformer")).unwrap();
+        let b = 3;
+        let (ids, mask) = text_batch(&cfg, b);
+        let e = text_encoder.forward(&ids, &mask).unwrap();
+        let text = model.prepare_text(&e, &mask).unwrap();
+        let t = targets(&cfg, b, 1);
+        let noise = FlowNoise::sample(&t, &mut ChaCha8Rng::seed_from_u64(2)).unwrap();
+        let loss = flow_matching_loss(&model, &text, &t, &noise, cfg.lambda_action).unwrap();
+        assert_eq!(loss.world.is_some(), variant.has_world_branch());
+        let grads = loss.total.backward().unwrap();
+        let data = vm.data().lock().unwrap();
+        assert!(!data.is_empty());
+        let mut bad = Vec::new();
+        for (name, var) in data.iter() {
+            match grads.get(var.as_tensor()) {
+                None => bad.push(format!("{name}: no gradient")),
+                Some(g) => {
+                    let v: Vec<f32> = g.flatten_all().unwrap().to_vec1().unwrap();
+                    if v.iter().any(|x| !x.is_finite()) {
+                        bad.push(format!("{name}: non-finite gradient"));
+                    } else if v.iter().all(|x| *x == 0.0) {
+                        bad.push(format!("{name}: zero gradient"));
+                    }
+                }
+            }
+        }
+        assert!(bad.is_empty(), "{variant}: {bad:#?}");
+        // The analytic parameter count matches the built model.
+        let built: usize = data.iter().filter(|(n, _)| n.starts_with("transformer.")).map(|(_, v)| v.elem_count()).sum();
+        let db = cfg.dual_branch();
+        assert_eq!(built, db.world_params() + db.action_params(), "{variant}");
+        let text_built: usize = data.iter().filter(|(n, _)| n.starts_with("text.")).map(|(_, v)| v.elem_count()).sum();
+        assert_eq!(text_built, cfg.text.num_parameters(), "{variant}");
+    }
+}
+
+#[test]
+fn output_shapes_and_fused_inference_path_match_training_path() {
+    for variant in VARIANTS {
+        let cfg = WorldFlyConfig::tiny().with_variant(variant);
+        let vm = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+        let model = DualBranchTransformer::new(&cfg.dual_branch(), vb).unwrap();
+        let b = 2;
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let e = seeded_normal(&mut rng, &[b, 6, cfg.text_dim], &Device::Cpu).unwrap();
+        let mask = Tensor::new(&[[1f32, 1., 1., 1., 1., 1.], [1., 1., 1., 0., 0., 0.]], &Device::Cpu).unwrap();
+        let text = model.prepare_text(&e, &mask).unwrap();
+        let t = targets(&cfg, b, 3);
+        let hist = model.prepare_history(&t.history).unwrap();
+        let tau = Tensor::new(&[0.3f32, 0.9], &Device::Cpu).unwrap();
+        let run = |exec| model.forward(&hist, &text, t.future.as_ref(), &t.actions, &tau, exec).unwrap();
+        let (train, infer) = (run(Exec::Train), run(Exec::Infer));
+        assert_eq!(train.action.dims(), &[b, cfg.chunk_length, 8]);
+        let diff = (train.action - &infer.action).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(diff < 1e-5, "{variant}: action diff {diff}");
+        match (train.world, infer.world) {
+            (Some(a), Some(bw)) => {
+                assert_eq!(a.dims(), &[b, cfg.chunk_length, cfg.latent_channels, cfg.latent_height, cfg.latent_width]);
+                let diff = (a - bw).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+                assert!(diff < 1e-5, "{variant}: world diff {diff}");
+            }
+            (None, None) => assert_eq!(variant, Variant::ActionOnly),
+            _ => panic!("paths disagree on the world branch"),
+        }
+        // Padding is masked: changing a padded text position changes nothing.
+        let e2 = e.slice_assign(&[1..2, 4..5, 0..cfg.text_dim], &Tensor::ones((1, 1, cfg.text_dim), DType::F32, &Device::Cpu).unwrap()).unwrap();
+        let text2 = model.prepare_text(&e2, &mask).unwrap();
+        let a1 = model.forward(&hist, &text, t.future.as_ref(), &t.actions, &tau, Exec::Infer).unwrap().action;
+        let a2 = model.forward(&hist, &text2, t.future.as_ref(), &t.actions, &tau, Exec::Infer).unwrap().action;
+        let diff = (a1 - a2).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(diff < 1e-6, "{variant}: padding leaked {diff}");
+    }
+}
+
+#[test]
+fn coupling_carries_information_between_branches_only_in_worldfly() {
+    // Changing the noisy future changes the actions only through coupling.
+    for (variant, coupled) in [(Variant::WorldFly, true), (Variant::NoCoupling, false)] {
+        let cfg = WorldFlyConfig::tiny().with_variant(variant);
+        let vm = VarMap::new();
+        let model = DualBranchTransformer::new(&cfg.dual_branch(), VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let e = seeded_normal(&mut rng, &[1, 4, cfg.text_dim], &Device::Cpu).unwrap();
+        let text = model.prepare_text(&e, &Tensor::ones((1, 4), DType::F32, &Device::Cpu).unwrap()).unwrap();
+        let t = targets(&cfg, 1, 4);
+        let hist = model.prepare_history(&t.history).unwrap();
+        let tau = Tensor::new(&[0.5f32], &Device::Cpu).unwrap();
+        let f1 = t.future.clone().unwrap();
+        let f2 = (&f1 + 1.0).unwrap();
+        let a1 = model.forward(&hist, &text, Some(&f1), &t.actions, &tau, Exec::Infer).unwrap().action;
+        let a2 = model.forward(&hist, &text, Some(&f2), &t.actions, &tau, Exec::Infer).unwrap().action;
+        let diff = (a1 - a2).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert_eq!(diff > 1e-6, coupled, "{variant}: {diff}");
+    }
+}
+
+/// A tiny model overfits four samples: the loss falls by at least 10x and the
+/// sampler, run on the trained model, returns the training primitives.
+#[test]
+fn tiny_model_overfits_and_sampler_recovers_the_training_actions() {
+    let cfg = WorldFlyConfig::tiny();
+    let dev = Device::Cpu;
+    let vm = VarMap::new();
+    let model = DualBranchTransformer::new(&cfg.dual_branch(), VarBuilder::from_varmap(&vm, DType::F32, &dev)).unwrap();
+    let n = 4;
+    // Distinct instructions (as fixed embeddings) and distinct histories; a static
+    // scene: the future latents repeat the newest history latent.
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let (c, h, w) = (cfg.latent_channels, cfg.latent_height, cfg.latent_width);
+    let history = seeded_normal(&mut rng, &[n, cfg.history_length, c, h, w], &dev).unwrap();
+    let future = history.narrow(1, cfg.history_length - 1, 1).unwrap().repeat((1, cfg.chunk_length, 1, 1, 1)).unwrap();
+    let chunks = vec![
+        vec![Primitive::Forward3m, Primitive::Forward3m, Primitive::TurnLeft30, Primitive::Forward6m],
+        vec![Primitive::TurnRight30, Primitive::Forward9m, Primitive::Up3m, Primitive::Stop],
+        vec![Primitive::Down3m, Primitive::Left3m, Primitive::Right3m, Primitive::Forward3m],
+        vec![Primitive::Stop, Primitive::Stop, Primitive::Stop, Primitive::Stop],
+    ];
+    let norm = ActionNormalizer::from_table();
+    let actions = norm.targets_tensor(&chunks, &dev).unwrap();
+    let text_e = seeded_normal(&mut rng, &[n, 5, cfg.text_dim], &dev).unwrap();
+    let mask = Tensor::ones((n, 5), DType::F32, &dev).unwrap();
+    // Each step sees every sample `rep` times with independent (tau, noise).
+    let rep = env_or("OVERFIT_REP", 2.0) as usize;
+    let big = |t: &Tensor| t.repeat(&[rep, 1, 1, 1, 1][..t.rank()]).unwrap();
+    let targets = FlowTargets { history: big(&history), future: Some(big(&future)), actions: big(&actions) };
+    let text_big = big(&text_e);
+    let mask_big = mask.repeat((rep, 1)).unwrap();
+
+    let eval = |seed: u64| -> f32 {
+        let mut r = ChaCha8Rng::seed_from_u64(seed);
+        let text = model.prepare_text(&text_big, &mask_big).unwrap();
+        let mut sum = 0.0;
+        for _ in 0..4 {
+            let noise = FlowNoise::sample(&targets, &mut r).unwrap();
+            sum += flow_matching_loss(&model, &text, &targets, &noise, 1.0).unwrap().total.to_scalar::<f32>().unwrap();
+        }
+        sum / 4.0
+    };
+    let before = eval(100);
+    let mut opt = candle_nn::AdamW::new(
+        vm.all_vars(),
+        candle_nn::ParamsAdamW { lr: env_or("OVERFIT_LR", 5e-3), weight_decay: 0.0, ..Default::default() },
+    )
+    .unwrap();
+    let mut r = ChaCha8Rng::seed_from_u64(12);
+    let t_train = std::time::Instant::now();
+    for _ in 0..env_or("OVERFIT_STEPS", 300.0) as usize {
+        let text = model.prepare_text(&text_big, &mask_big).unwrap();
+        let noise = FlowNoise::sample(&targets, &mut r).unwrap();
+        let loss = flow_matching_loss(&model, &text, &targets, &noise, 1.0).unwrap();
+        opt.backward_step(&loss.total).unwrap();
+    }
+    eprintln!("train time {:?}", t_train.elapsed());
+    let after = eval(100);
+    eprintln!("overfit: loss {before:.4} -> {after:.4} ({:.1}x)", before / after);
+    assert!(before / after >= 10.0, "loss fell only {before} -> {after}");
+
+    // Sampling from fresh noise recovers the training chunks.
+    let text = model.prepare_text(&text_e, &mask).unwrap();
+    let hist = model.prepare_history(&history).unwrap();
+    let mut r = ChaCha8Rng::seed_from_u64(77);
+    let wn = seeded_normal(&mut r, &[n, cfg.chunk_length, c, h, w], &dev).unwrap();
+    let an = seeded_normal(&mut r, &[n, cfg.chunk_length, 8], &dev).unwrap();
+    let s = euler_sample(&model, &hist, &text, Some(wn), an, 20, Exec::Infer).unwrap();
+    let plans = decode_actions(&s.actions, &norm).unwrap();
+    let mut correct = 0;
+    for (plan, chunk) in plans.iter().zip(&chunks) {
+        for (a, p) in plan.iter().zip(chunk) {
+            if a.decoded.valid && a.decoded.primitive == *p {
+                correct += 1;
+            }
+        }
+    }
+    eprintln!("sampled actions matching the training primitives: {correct}/16");
+    assert!(correct >= 15, "only {correct}/16 sampled actions decode to the training primitives: {plans:?}");
+    // The world branch learned the static scene: sampled future ~ newest history.
+    let err = (s.future.unwrap() - &future).unwrap().sqr().unwrap().mean_all().unwrap().to_scalar::<f32>().unwrap();
+    eprintln!("sampled future latent MSE {err:.4}");
+    assert!(err < 0.5, "future latent mse {err}");
+}
