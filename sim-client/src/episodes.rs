@@ -76,6 +76,9 @@ pub struct Episode {
     pub start: Pose,
     pub goal: [f64; 3],
     pub instruction: String,
+    /// The route phrases the instruction was joined from (for LLM merging).
+    #[serde(default)]
+    pub instruction_phrases: Vec<String>,
     /// The A* demonstration, ending with Stop.
     pub expert_actions: Vec<Primitive>,
     /// L of SPL, metres.
@@ -240,7 +243,7 @@ pub fn sample_candidate(
         return None;
     }
     let sketch = RouteSketch { ctx, plan: &plan, goal, nodes: route };
-    let instruction = instructions::generate(&sketch, &mut rng);
+    let (instruction, instruction_phrases) = instructions::generate(&sketch, &mut rng);
     let episode = Episode {
         id: format!("{}-{:05}", split.name(), index),
         split,
@@ -249,6 +252,7 @@ pub fn sample_candidate(
         start,
         goal,
         instruction,
+        instruction_phrases,
         expert_actions: plan.actions.clone(),
         expert_length: plan.length,
     };

@@ -325,6 +325,7 @@ mod tests {
             start: Pose::new([0.0, 0.0, 10.0], 0.0),
             goal,
             instruction: "Fly east and stop.".into(),
+            instruction_phrases: vec![],
             expert_length: 18.0,
             expert_actions: actions,
         }

@@ -47,6 +47,10 @@ pub struct ExpertParams {
     /// vertical moves could then only overfly low buildings, which would turn the
     /// canyon benchmark into a roof-top one, so they are off by default.
     pub allow_vertical: bool,
+    /// Weight on the heuristic (weighted A*, f = g + w h). 1 is plain A*; a little
+    /// above 1 cuts the expansions along wide streets by an order of magnitude,
+    /// at a bounded (and in practice tiny) cost in route length.
+    pub heuristic_weight: f64,
     /// Altitude band for vertical moves, metres (used when `allow_vertical`).
     pub min_altitude: f64,
     pub max_altitude: f64,
@@ -60,6 +64,7 @@ impl Default for ExpertParams {
             tie_break: 0.01,
             max_expansions: 400_000,
             allow_vertical: false,
+            heuristic_weight: 1.2,
             min_altitude: 3.0,
             max_altitude: 60.0,
         }
@@ -189,7 +194,7 @@ fn dist3(a: [f64; 3], b: [f64; 3]) -> f64 {
 
 /// Discount on the raster distance: 16-neighbour paths overestimate straight
 /// lines by up to ~2.7%, and the goal cell is up to a cell away.
-const FIELD_DISCOUNT: f64 = 0.97;
+const FIELD_DISCOUNT: f64 = 0.98;
 
 struct SearchNode {
     pose: Pose,
@@ -248,7 +253,7 @@ pub fn plan(
     let mut best: HashMap<(i64, i64, i64, i64), f64> = HashMap::new();
     best.insert(key(&start), 0.0);
     let mut open = BinaryHeap::new();
-    open.push(HeapItem(heuristic(start.position), 0));
+    open.push(HeapItem(params.heuristic_weight * heuristic(start.position), 0));
     let mut expansions = 0usize;
     while let Some(HeapItem(_, k)) = open.pop() {
         let (pose, g) = (nodes[k].pose, nodes[k].g);
@@ -284,7 +289,7 @@ pub fn plan(
             }
             best.insert(kk, ng);
             nodes.push(SearchNode { pose: next, parent: k as u32, action: a, g: ng, length: nodes[k].length + step_len });
-            open.push(HeapItem(ng + heuristic(next.position), nodes.len() - 1));
+            open.push(HeapItem(ng + params.heuristic_weight * heuristic(next.position), nodes.len() - 1));
         }
     }
     Err(PlanError::NoRoute { goal, expansions })
@@ -350,7 +355,9 @@ mod tests {
         let goal = [60.0, 80.0, 10.0];
         let free = flight_free_space(&world, [-20.0, -30.0], [120.0, 100.0], 10.0, 1.0, 2.0);
         let field = DistanceField::to_goal(&free, [goal[0], goal[1]]);
-        let plan = plan(&kin, start, goal, Some(&field), &ExpertParams::default()).unwrap();
+        // Plain A* (weight 1) for the optimality claims below.
+        let exact = ExpertParams { heuristic_weight: 1.0, ..ExpertParams::default() };
+        let plan = plan(&kin, start, goal, Some(&field), &exact).unwrap();
         assert_eq!(plan.actions.last(), Some(&Primitive::Stop));
         assert_eq!(plan.poses.len(), plan.actions.len());
         let ps = replay(&kin, start, &plan.actions);

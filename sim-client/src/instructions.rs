@@ -60,70 +60,106 @@ pub fn nearest_street(map: &CityMap, p: [f64; 2], radius: f64) -> Option<String>
         .map(|(_, n)| n.clone())
 }
 
+/// Turns separated by less than this much flying are one manoeuvre: the lattice
+/// expert often turns 30 degrees, moves a step, and turns again.
+const TURN_MERGE_METRES: f64 = 20.0;
+/// Fly legs shorter than this are not worth a phrase.
+const MIN_FLY_METRES: f64 = 10.0;
+
+/// A manoeuvre being collected: net angle and where it began.
+struct TurnCluster {
+    net: i32,
+    at: [f64; 2],
+    /// Metres flown in the episode when the cluster began.
+    flown_before: f64,
+    /// Metres flown since the cluster's last turn.
+    since_last_turn: f64,
+    /// Index of the pose after the cluster's last turn.
+    end_pose: usize,
+}
+
 /// Extract the route's cues (steps 1-3 above).
 pub fn cues(route: &RouteSketch<'_>) -> Vec<Cue> {
     let map = &route.ctx.map;
     let graph = &route.ctx.graph;
     let junctions: Vec<[f64; 2]> = graph.junctions().iter().map(|&n| graph.nodes[n].position).collect();
-    let start_xy = route.plan.poses.first().map(|p| [p.position[0], p.position[1]]).unwrap_or([0.0, 0.0]);
     let actions = &route.plan.actions;
     let poses = &route.plan.poses;
+    let xy = |k: usize| poses.get(k).map_or([route.goal[0], route.goal[1]], |p| [p.position[0], p.position[1]]);
+    let start_xy = xy(0);
     let mut out = Vec::new();
-    let mut i = 0;
+    let mut flown = 0.0;
     let mut leg_start = start_xy;
-    let mut flown_total = 0.0;
-    while i < actions.len() {
-        let a = actions[i];
-        if a == Primitive::Stop {
-            break;
+    let mut leg_flown_at_start = 0.0;
+    let mut cluster: Option<TurnCluster> = None;
+
+    // Emit the cluster if it is a real turn (else it was a heading correction).
+    let flush = |c: TurnCluster, out: &mut Vec<Cue>, leg_start: &mut [f64; 2], leg_flown_at_start: &mut f64| {
+        if c.net.abs() < 60 {
+            return;
         }
-        if matches!(a, Primitive::TurnLeft30 | Primitive::TurnRight30) {
-            let mut net = 0i32;
-            let at = [poses[i].position[0], poses[i].position[1]];
-            while i < actions.len() && matches!(actions[i], Primitive::TurnLeft30 | Primitive::TurnRight30) {
-                net += if actions[i] == Primitive::TurnLeft30 { 30 } else { -30 };
-                i += 1;
+        let fly = c.flown_before - *leg_flown_at_start;
+        if fly >= MIN_FLY_METRES {
+            out.push(Cue::Fly { metres: fly, junctions_passed: junctions_along(&junctions, *leg_start, c.at, start_xy) });
+        }
+        let yaw = poses.get(c.end_pose).map_or(0.0, |p| p.yaw);
+        let from = xy(c.end_pose);
+        let ahead = [from[0] + 25.0 * yaw.cos(), from[1] + 25.0 * yaw.sin()];
+        let at_start = c.flown_before < MIN_FLY_METRES;
+        let near_junction = junctions.iter().any(|j| dist2(*j, c.at) < 18.0);
+        let passed = junctions_along(&junctions, *leg_start, c.at, start_xy);
+        out.push(Cue::Turn {
+            degrees: c.net,
+            at_start,
+            ordinal: (near_junction && !at_start).then_some(passed + 1),
+            landmark: nearest_landmark(map, c.at, 70.0),
+            street: nearest_street(map, ahead, 12.0),
+        });
+        *leg_start = c.at;
+        *leg_flown_at_start = c.flown_before;
+    };
+
+    for (k, &a) in actions.iter().enumerate() {
+        match a {
+            Primitive::Stop => break,
+            Primitive::TurnLeft30 | Primitive::TurnRight30 => {
+                let d = if a == Primitive::TurnLeft30 { 30 } else { -30 };
+                match cluster.as_mut() {
+                    Some(c) if c.since_last_turn < TURN_MERGE_METRES => {
+                        c.net += d;
+                        c.since_last_turn = 0.0;
+                        c.end_pose = k + 1;
+                    }
+                    _ => {
+                        if let Some(c) = cluster.take() {
+                            flush(c, &mut out, &mut leg_start, &mut leg_flown_at_start);
+                        }
+                        cluster = Some(TurnCluster { net: d, at: xy(k), flown_before: flown, since_last_turn: 0.0, end_pose: k + 1 });
+                    }
+                }
             }
-            if net.abs() < 60 {
-                continue; // a heading correction, not a turn worth describing
+            _ => {
+                let step = dist2(xy(k), xy(k + 1));
+                flown += step;
+                if let Some(c) = cluster.as_mut() {
+                    c.since_last_turn += step;
+                }
             }
-            // Where the UAV is heading afterwards: 20 m along the new yaw.
-            let yaw = poses.get(i).map_or(0.0, |p| p.yaw);
-            let ahead = [at[0] + 20.0 * yaw.cos(), at[1] + 20.0 * yaw.sin()];
-            let near_junction = junctions.iter().any(|j| dist2(*j, at) < 18.0);
-            let passed = junctions_along(&junctions, leg_start, at, start_xy);
-            let at_start = flown_total < 10.0;
-            out.push(Cue::Turn {
-                degrees: net,
-                at_start,
-                ordinal: (near_junction && !at_start).then_some(passed + 1),
-                landmark: nearest_landmark(map, at, 70.0),
-                street: nearest_street(map, ahead, 12.0),
-            });
-            leg_start = at;
-            continue;
-        }
-        // A run of moves.
-        let from = [poses[i].position[0], poses[i].position[1]];
-        let mut metres = 0.0;
-        while i < actions.len() && !matches!(actions[i], Primitive::TurnLeft30 | Primitive::TurnRight30 | Primitive::Stop) {
-            let next = poses.get(i + 1).map(|p| p.position).unwrap_or(route.goal);
-            metres += dist2([poses[i].position[0], poses[i].position[1]], [next[0], next[1]]);
-            i += 1;
-        }
-        let to = poses.get(i).map_or(from, |p| [p.position[0], p.position[1]]);
-        flown_total += metres;
-        // Merge with a previous fly leg split by a small heading correction.
-        let passed = junctions_along(&junctions, from, to, start_xy);
-        if let Some(Cue::Fly { metres: m, junctions_passed }) = out.last_mut() {
-            *m += metres;
-            *junctions_passed += passed;
-        } else {
-            out.push(Cue::Fly { metres, junctions_passed: passed });
         }
     }
+    if let Some(c) = cluster.take() {
+        flush(c, &mut out, &mut leg_start, &mut leg_flown_at_start);
+    }
     let goal_xy = [route.goal[0], route.goal[1]];
-    out.push(Cue::Goal { landmark: nearest_landmark(map, goal_xy, 50.0), street: nearest_street(map, goal_xy, 15.0) });
+    let last_fly = flown - leg_flown_at_start;
+    if last_fly >= MIN_FLY_METRES {
+        out.push(Cue::Fly { metres: last_fly, junctions_passed: junctions_along(&junctions, leg_start, goal_xy, start_xy) });
+    }
+    // The goal's street: the one under the last stretch before the goal (the
+    // nearest centre-line to the goal itself may be the cross street at the end).
+    let before_goal = (0..poses.len()).rev().map(xy).find(|p| dist2(*p, goal_xy) >= 20.0).unwrap_or(start_xy);
+    let probe = [(before_goal[0] + goal_xy[0]) / 2.0, (before_goal[1] + goal_xy[1]) / 2.0];
+    out.push(Cue::Goal { landmark: nearest_landmark(map, goal_xy, 50.0), street: nearest_street(map, probe, 15.0) });
     out
 }
 
@@ -245,11 +281,12 @@ pub fn join<R: Rng>(phrases: &[String], rng: &mut R) -> String {
     sentences.join(" ")
 }
 
-/// The template instruction for a route.
-pub fn generate<R: Rng>(route: &RouteSketch<'_>, rng: &mut R) -> String {
+/// The template instruction for a route, and the phrases it was joined from
+/// (kept so an LLM can merge them later).
+pub fn generate<R: Rng>(route: &RouteSketch<'_>, rng: &mut R) -> (String, Vec<String>) {
     let cs = cues(route);
     let ps = phrases(&cs, rng);
-    join(&ps, rng)
+    (join(&ps, rng), ps)
 }
 
 #[cfg(test)]

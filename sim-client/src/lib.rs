@@ -2,20 +2,35 @@
 //!
 //! Module map (one concept each):
 //! - [`city`]: the map data model and file format (shared by everything below).
+//! - [`citygen`]: seeded procedural cities and the canonical benchmark maps.
 //! - [`pose`]: the UAV/camera pose (position, yaw).
+//! - [`render`]: first-person CPU renderer and its benchmark.
 //! - [`spatial`]: uniform-grid index: collision, ray casts, clearance.
 //! - [`skeleton`], [`graph`]: bird's-eye street raster, thinning, street graph, intersections.
 //! - [`uav`]: kinematics of the 10 primitives and the collision rule.
+//! - [`expert`]: the A* demonstration planner.
 //! - [`metrics`]: NE, SR, OSR, SPL, ... and the summary.
-//! - [`citygen`]: seeded procedural cities and the canonical benchmark maps.
-//! - [`render`]: first-person CPU renderer (column sweep over the grid) and its benchmark.
+//! - [`episodes`], [`splits`]: episode sampling, the intersection partition, train/easy/hard.
+//! - [`instructions`]: route -> English instruction (templates; optional LLM merge).
+//! - [`policy`], [`eval`], [`camera`]: the policy contract, reference policies, the evaluation loop.
+//! - [`datagen`], [`stats`]: OpenFly-format dataset export; split statistics and plots.
 
+pub mod camera;
 pub mod city;
-pub mod pose;
-pub mod spatial;
-pub mod graph;
-pub mod metrics;
-pub mod skeleton;
-pub mod uav;
 pub mod citygen;
+pub mod pose;
 pub mod render;
+pub mod spatial;
+pub mod datagen;
+pub mod episodes;
+pub mod eval;
+pub mod expert;
+pub mod graph;
+pub mod instructions;
+pub mod llm;
+pub mod metrics;
+pub mod policy;
+pub mod skeleton;
+pub mod splits;
+pub mod stats;
+pub mod uav;

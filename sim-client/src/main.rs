@@ -10,7 +10,9 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use worldfly_sim::camera::MapCamera;
 use worldfly_sim::episodes::{sample_candidate, Episode, Split};
+use worldfly_sim::expert::{plan as expert_plan, DistanceField, ExpertParams};
 use worldfly_sim::eval::{run_split, Camera, EvalConfig, EvalRun, DEFAULT_MAX_STEPS};
+use worldfly_sim::llm::LlmClient;
 use worldfly_sim::metrics::DEFAULT_SUCCESS_RADIUS;
 use worldfly_sim::policy::{ExpertPolicy, Policy, RandomPolicy};
 use worldfly_sim::render::{render_bench, CameraParams};
@@ -85,6 +87,48 @@ struct EvalArgs {
     /// Seed of the random policy.
     #[arg(long, default_value_t = 0)]
     policy_seed: u64,
+    #[command(flatten)]
+    llm: LlmArgs,
+}
+
+/// Optional LLM merging of the instruction phrases (the paper uses Qwen3-VL).
+#[derive(Args, Debug, Clone)]
+struct LlmArgs {
+    /// OpenAI-compatible chat endpoint (e.g. http://127.0.0.1:8000/v1) that merges
+    /// each route's phrases into the instruction; without it the templates are used.
+    #[arg(long, value_name = "URL", env = "WORLDFLY_LLM_ENDPOINT")]
+    llm_endpoint: Option<String>,
+    /// Model name sent to the endpoint.
+    #[arg(long, default_value = "qwen3-vl", env = "WORLDFLY_LLM_MODEL")]
+    llm_model: String,
+    /// On an endpoint error keep the template instruction (with a warning) instead of failing.
+    #[arg(long, requires = "llm_endpoint")]
+    llm_fallback: bool,
+}
+
+/// Replace template instructions by LLM-merged ones when an endpoint is given.
+fn apply_llm(episodes: &mut [Episode], llm: &LlmArgs) -> Result<()> {
+    let Some(url) = &llm.llm_endpoint else { return Ok(()) };
+    let client = LlmClient::new(url, &llm.llm_model)?;
+    let bar = ProgressBar::new(episodes.len() as u64);
+    bar.set_message("merging instructions with the LLM");
+    let mut fallbacks = 0usize;
+    for e in episodes.iter_mut() {
+        match client.merge(&e.instruction_phrases) {
+            Ok(text) => e.instruction = text,
+            Err(err) if llm.llm_fallback => {
+                fallbacks += 1;
+                bar.println(format!("warning: episode {}: {err}; keeping the template instruction", e.id));
+            }
+            Err(err) => return Err(err).with_context(|| format!("merging the instruction of episode {}", e.id)),
+        }
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    if fallbacks > 0 {
+        eprintln!("warning: {fallbacks} of {} instructions kept their template text", episodes.len());
+    }
+    Ok(())
 }
 
 #[derive(Args, Debug)]
@@ -101,6 +145,8 @@ struct DatagenArgs {
     /// Frame size in pixels (square).
     #[arg(long, default_value_t = 224)]
     size: u32,
+    #[command(flatten)]
+    llm: LlmArgs,
 }
 
 #[derive(Args, Debug)]
@@ -111,6 +157,8 @@ struct StatsArgs {
     out: PathBuf,
     #[arg(long, default_value_t = CANONICAL_SEED)]
     seed: u64,
+    #[command(flatten)]
+    llm: LlmArgs,
 }
 
 #[derive(Args, Debug)]
@@ -121,6 +169,12 @@ struct BenchArgs {
     /// Episodes to plan for the expert timing.
     #[arg(long, default_value_t = 50)]
     episodes: usize,
+    /// Override the expert's heuristic weight (weighted A*), to measure its effect.
+    #[arg(long)]
+    heuristic_weight: Option<f64>,
+    /// Also re-plan each episode with plain A* (weight 1) and report the route-length gap.
+    #[arg(long)]
+    optimality_gap: bool,
 }
 
 fn main() -> Result<()> {
@@ -169,7 +223,8 @@ fn evaluate(args: EvalArgs) -> Result<()> {
         TestSplit::Hard => Split::Hard,
     };
     let bench = load_benchmark()?;
-    let episodes = split_episodes(&bench, split, args.seed, args.episodes)?;
+    let mut episodes = split_episodes(&bench, split, args.seed, args.episodes)?;
+    apply_llm(&mut episodes, &args.llm)?;
     let mut policy: Box<dyn Policy> = match args.policy {
         PolicyKind::Expert => Box::new(ExpertPolicy::default()),
         PolicyKind::Random => Box::new(RandomPolicy::new(args.policy_seed)),
@@ -216,7 +271,8 @@ fn evaluate(args: EvalArgs) -> Result<()> {
 
 fn datagen(args: DatagenArgs) -> Result<()> {
     let bench = load_benchmark()?;
-    let episodes = split_episodes(&bench, args.split, args.seed, args.episodes)?;
+    let mut episodes = split_episodes(&bench, args.split, args.seed, args.episodes)?;
+    apply_llm(&mut episodes, &args.llm)?;
     let camera = CameraParams { width: args.size, height: args.size, ..CameraParams::default() };
     let bar = ProgressBar::new(episodes.len() as u64);
     bar.set_style(
@@ -240,7 +296,8 @@ fn datagen(args: DatagenArgs) -> Result<()> {
 
 fn stats(args: StatsArgs) -> Result<()> {
     let bench = load_benchmark()?;
-    let episodes = split_episodes(&bench, args.split, args.seed, None)?;
+    let mut episodes = split_episodes(&bench, args.split, args.seed, None)?;
+    apply_llm(&mut episodes, &args.llm)?;
     let report = worldfly_sim::stats::write_stats(&episodes, args.split, &args.out)?;
     println!("{}", serde_json::to_string_pretty(&report.headline())?);
     println!("wrote plots and stats.json to {}", args.out.display());
@@ -248,7 +305,10 @@ fn stats(args: StatsArgs) -> Result<()> {
 }
 
 fn bench(args: BenchArgs) -> Result<()> {
-    let bench = load_benchmark()?;
+    let mut bench = load_benchmark()?;
+    if let Some(w) = args.heuristic_weight {
+        bench.expert.heuristic_weight = w;
+    }
     let cam = CameraParams::default();
     let map = &bench.contexts[0].map;
     let r = render_bench(map, &cam, args.frames);
@@ -258,16 +318,25 @@ fn bench(args: BenchArgs) -> Result<()> {
     );
     // Expert: plan candidates of the easy split until `episodes` are accepted.
     let pool = bench.split_intersections(Split::Easy);
-    let (mut plan_ms, mut total_ms, mut expansions) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut plan_ms, mut total_ms, mut expansions, mut lengths) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut gaps: Vec<f64> = Vec::new();
     let mut i = 0u64;
     while plan_ms.len() < args.episodes && i < 20 * args.episodes as u64 + 100 {
         let inter = &bench.intersections[pool[i as usize % pool.len()]];
         let ctx = &bench.contexts[inter.map_index];
         let t = Instant::now();
-        if let Some((_, plan)) = sample_candidate(ctx, Split::Easy, 7, i, inter.id, inter.node, &bench.sampling, &bench.expert) {
+        if let Some((episode, plan)) = sample_candidate(ctx, Split::Easy, 7, i, inter.id, inter.node, &bench.sampling, &bench.expert) {
             total_ms.push(t.elapsed().as_secs_f64() * 1e3);
+            if args.optimality_gap {
+                let field = DistanceField::to_goal(&ctx.free, [episode.goal[0], episode.goal[1]]);
+                let exact = ExpertParams { heuristic_weight: 1.0, ..bench.expert };
+                if let Ok(best) = expert_plan(&ctx.kinematics(), episode.start, episode.goal, Some(&field), &exact) {
+                    gaps.push(plan.length / best.length - 1.0);
+                }
+            }
             plan_ms.push(plan.planning_ms);
             expansions.push(plan.expansions as f64);
+            lengths.push(plan.length);
         }
         i += 1;
     }
@@ -276,12 +345,23 @@ fn bench(args: BenchArgs) -> Result<()> {
     sorted.sort_by(f64::total_cmp);
     let p95 = sorted.get(((sorted.len() as f64 * 0.95) as usize).min(sorted.len().saturating_sub(1))).copied().unwrap_or(0.0);
     println!(
-        "expert: {} episodes, A* {:.1} ms/episode mean ({:.1} ms p95, {:.0} expansions mean); with heuristic field and instruction {:.1} ms/episode",
+        "expert: {} episodes (heuristic weight {}), A* {:.1} ms/episode mean ({:.1} ms p95, {:.0} expansions, route {:.1} m mean); with heuristic field and instruction {:.1} ms/episode",
         plan_ms.len(),
+        bench.expert.heuristic_weight,
         mean(&plan_ms),
         p95,
         mean(&expansions),
+        mean(&lengths),
         mean(&total_ms)
     );
+    if args.optimality_gap {
+        let worst = gaps.iter().copied().fold(0.0, f64::max);
+        println!(
+            "expert route length vs plain A* (weight 1) on the same episodes: +{:.2}% mean, +{:.2}% worst ({} episodes)",
+            100.0 * mean(&gaps),
+            100.0 * worst,
+            gaps.len()
+        );
+    }
     Ok(())
 }

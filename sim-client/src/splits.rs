@@ -70,6 +70,8 @@ pub struct Benchmark {
     pub hard_intersections: Vec<usize>,
     pub sampling: SamplingParams,
     pub expert: ExpertParams,
+    /// Size of the `easy` split that `train` is kept disjoint from.
+    pub easy_episodes: usize,
 }
 
 impl Benchmark {
@@ -136,7 +138,15 @@ impl Benchmark {
             }
             round += 1;
         }
-        Ok(Benchmark { contexts, intersections, train_intersections, hard_intersections, sampling, expert: ExpertParams::default() })
+        Ok(Benchmark {
+            contexts,
+            intersections,
+            train_intersections,
+            hard_intersections,
+            sampling,
+            expert: ExpertParams::default(),
+            easy_episodes: TEST_EPISODES,
+        })
     }
 
     /// The intersections a split draws from.
@@ -162,7 +172,7 @@ impl Benchmark {
 
     /// Generate `count` episodes of `split` with `seed`.
     pub fn generate(&self, split: Split, seed: u64, count: usize) -> Result<Vec<Episode>, SplitError> {
-        let exclude = if split == Split::Train { self.generate(Split::Easy, seed, TEST_EPISODES)? } else { Vec::new() };
+        let exclude = if split == Split::Train { self.generate(Split::Easy, seed, self.easy_episodes)? } else { Vec::new() };
         self.generate_excluding(split, seed, count, &exclude)
     }
 
@@ -223,7 +233,11 @@ mod tests {
     fn small_benchmark() -> Benchmark {
         let p = CityParams { size: [320.0, 320.0], landmarks: 2, ..CityParams::default() };
         let maps = vec![generate("t-a", 11, &p), generate("t-b", 12, &p), generate("t-hard", 13, &p)];
-        Benchmark::from_maps(maps, "t-hard", 8, 4).unwrap()
+        let mut b = Benchmark::from_maps(maps, "t-hard", 8, 4).unwrap();
+        // Shorter routes keep the debug-build test fast; the limits still apply.
+        b.sampling.max_route = 150.0;
+        b.easy_episodes = 6;
+        b
     }
 
     #[test]
@@ -235,9 +249,9 @@ mod tests {
             assert!(!b.train_intersections.contains(id));
             assert_eq!(b.intersections[*id].map, "t-hard");
         }
-        let train = b.generate(Split::Train, 1, 24).unwrap();
-        let easy = b.generate(Split::Easy, 1, 10).unwrap();
-        let hard = b.generate(Split::Hard, 1, 6).unwrap();
+        let train = b.generate(Split::Train, 1, 10).unwrap();
+        let easy = b.generate(Split::Easy, 1, b.easy_episodes).unwrap();
+        let hard = b.generate(Split::Hard, 1, 4).unwrap();
         // TEST-HARD intersections and its map never appear in train.
         assert!(train.iter().all(|e| b.train_intersections.contains(&e.intersection) && e.map != "t-hard"));
         assert!(hard.iter().all(|e| b.hard_intersections.contains(&e.intersection) && e.map == "t-hard"));
@@ -252,8 +266,8 @@ mod tests {
             assert!(!e.instruction.is_empty());
         }
         // Deterministic, and a different seed draws different episodes.
-        assert_eq!(b.generate(Split::Hard, 1, 6).unwrap(), hard);
-        assert_ne!(b.generate(Split::Hard, 2, 6).unwrap(), hard);
+        assert_eq!(b.generate(Split::Hard, 1, 4).unwrap(), hard);
+        assert_ne!(b.generate(Split::Hard, 2, 4).unwrap(), hard);
         // Every demonstration replays to success with SPL 1.
         for e in easy.iter().chain(&hard) {
             let ctx = b.context(&e.map).unwrap();
