@@ -53,6 +53,10 @@ const TEXEL: f64 = 0.25;
 const FOG_DENSITY: f64 = 1.0 / 600.0;
 const FOG_LUT_STEP: f64 = 1.0;
 const FOG_LUT_LEN: usize = 4096;
+/// Sky lookup: entries per unit of ray slope, and length (the gradient is
+/// flat above slope 1 / 1.4).
+const SKY_LUT_SCALE: f64 = 1024.0;
+const SKY_LUT_LEN: usize = 1024;
 
 /// Ground material classes stored in the texture (high 3 bits; the low 5
 /// bits are a per-texel brightness jitter so surfaces are not flat).
@@ -113,6 +117,7 @@ pub struct Renderer {
     sky_horizon: [f32; 3],
     sky_zenith: [f32; 3],
     fog_lut: Vec<f32>,
+    sky_lut: Vec<[u8; 3]>,
 }
 
 /// What a pixel's ray meets first. `d` is the horizontal distance, metres.
@@ -137,6 +142,7 @@ struct Span {
 /// See [`Renderer::facade`].
 #[derive(Debug, Clone, Copy)]
 struct Facade {
+    fog: f32,
     lit: f32,
     in_bay: bool,
     bay: u32,
@@ -219,7 +225,7 @@ impl Renderer {
         let fog_lut = (0..FOG_LUT_LEN)
             .map(|i| if i + 1 == FOG_LUT_LEN { 0.0 } else { (-(i as f64 * FOG_LUT_STEP) * FOG_DENSITY).exp() as f32 })
             .collect();
-        Self {
+        let mut r = Self {
             index,
             looks,
             ground: GroundTexture::new(map),
@@ -227,7 +233,10 @@ impl Renderer {
             sky_horizon: [205.0, 218.0, 230.0],
             sky_zenith: [70.0, 125.0, 200.0],
             fog_lut,
-        }
+            sky_lut: Vec::new(),
+        };
+        r.sky_lut = (0..SKY_LUT_LEN).map(|i| to_u8(r.sky(i as f64 / SKY_LUT_SCALE))).collect();
+        r
     }
 
     /// The spatial index the renderer uses (handy for callers that also
@@ -411,15 +420,18 @@ impl Renderer {
     }
 
     /// Colour of one pixel: surface colour, lit, then fogged towards the
-    /// horizon colour by its 3D distance.
+    /// horizon colour. Fog uses the *horizontal* distance `d`: for a camera
+    /// 10-20 m up it is within a few percent of the 3D distance for anything
+    /// far enough to be visibly fogged, and it is constant along a wall
+    /// column, so it is computed once per facade run.
     #[inline(always)]
     fn shade(&self, o: [f64; 3], dir: [f64; 2], k: f64, surf: Surface, cache: &mut Option<(usize, usize, u64, Facade)>) -> [u8; 3] {
-        let (color, d) = match surf {
-            Surface::Sky => return to_u8(self.sky(k)),
+        let (color, f) = match surf {
+            Surface::Sky => return self.sky_pixel(k),
             Surface::Ground { d } => {
                 let x = o[0] + d * dir[0];
                 let y = o[1] + d * dir[1];
-                (self.ground.sample(x, y), d)
+                (self.ground.sample(x, y), self.fog(d as f32))
             }
             Surface::Wall { building, edge, d } => {
                 let key = (building, edge, d.to_bits());
@@ -431,18 +443,23 @@ impl Renderer {
                         f
                     }
                 };
-                (self.wall_pixel(building, &f, o[2].max(1e-3) + k * d), d)
+                (self.wall_pixel(building, &f, o[2].max(1e-3) + k * d), f.fog)
             }
             Surface::Roof { building, d } => {
                 let lk = &self.looks[building];
                 let lit = 0.55 + 0.45 * self.sun[2] as f32;
-                (lk.roof.map(|v| v * lit), d)
+                (lk.roof.map(|v| v * lit), self.fog(d as f32))
             }
         };
-        let dist3 = d as f32 * (1.0 + (k * k) as f32).sqrt();
-        let f = self.fog(dist3);
         let hz = self.sky_horizon;
         to_u8([0, 1, 2].map(|c| hz[c] + (color[c] - hz[c]) * f))
+    }
+
+    /// Sky colour for ray slope `k`, from a lookup table of [`Self::sky`].
+    #[inline(always)]
+    fn sky_pixel(&self, k: f64) -> [u8; 3] {
+        let i = (k * SKY_LUT_SCALE) as i32;
+        self.sky_lut[(i.max(0) as usize).min(SKY_LUT_LEN - 1)]
     }
 
     /// Per-facade-column constants of a wall pixel run: everything that
@@ -477,6 +494,7 @@ impl Renderer {
         let bay_floor = fast_floor(bay);
         let fx = bay - bay_floor;
         Facade {
+            fog: self.fog(d as f32),
             lit,
             in_bay: (fx - 0.5).abs() < 0.5 * lk.win_w,
             bay: bay_floor as i64 as u32,
@@ -923,7 +941,7 @@ mod tests {
         let img = r.render_image(&poses[1], &cam);
         // Pixel (8, 0): focal 8 px, u = 0.5 / 8, v = 5.5 / 8, slope v / |(1, u)|.
         let (u, v) = (0.5 / 8.0, 5.5 / 8.0);
-        assert_eq!(img.get_pixel(8, 0).0, to_u8(r.sky(v / (1.0f64 + u * u).sqrt())));
+        assert_eq!(img.get_pixel(8, 0).0, r.sky_pixel(v / (1.0f64 + u * u).sqrt()));
         // Zero-sized cameras are clamped to 1x1.
         let tiny = r.render_image(&poses[0], &CameraParams { width: 0, height: 0, hfov_deg: 90.0 });
         assert_eq!((tiny.width(), tiny.height()), (1, 1));
