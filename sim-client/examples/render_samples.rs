@@ -52,34 +52,14 @@ fn main() -> anyhow::Result<()> {
 
     // 2. A landmark: the red tower, from the nearest street point 80-250 m
     //    away that has a clear line of sight to it.
-    let Some((ti, tower)) =
-        map.buildings.iter().enumerate().find(|(_, b)| b.landmark.as_ref().is_some_and(|l| l.description == "the red tower"))
-    else {
-        anyhow::bail!("no red tower");
+    let find = |name: &str| {
+        map.buildings.iter().position(|b| b.landmark.as_ref().is_some_and(|l| l.description == name))
     };
-    let n = tower.footprint.len() as f64;
-    let c = tower.footprint.iter().fold([0.0, 0.0], |a, p| [a[0] + p[0] / n, a[1] + p[1] / n]);
-    let mut best: Option<([f64; 3], f64)> = None;
-    for s in &map.streets {
-        for k in 0..=20 {
-            let t = k as f64 / 20.0;
-            let p = [s.from[0] + t * (s.to[0] - s.from[0]), s.from[1] + t * (s.to[1] - s.from[1]), 16.0];
-            let dd = dist([p[0], p[1]], c);
-            if !(80.0..250.0).contains(&dd) || best.is_some_and(|b| b.1 <= dd) {
-                continue;
-            }
-            // Sight lines to the tower at 30 m and 60 m up both reach it.
-            let sees = [30.0, 60.0].iter().all(|z| {
-                let d = [c[0] - p[0], c[1] - p[1], z - p[2]];
-                renderer.index().cast_ray(p, d, 400.0).is_some_and(|h| h.building == ti)
-            });
-            if sees {
-                best = Some((p, dd));
-            }
-        }
-    }
-    let Some((vp, _)) = best else { anyhow::bail!("no viewpoint sees the red tower") };
-    save(&renderer, Pose::new(vp, (c[1] - vp[1]).atan2(c[0] - vp[0])), &cam, &format!("{out}/landmark.png"))?;
+    let Some(ti) = find("the red tower") else { anyhow::bail!("no red tower") };
+    let Some((vp, yaw)) = viewpoint(map, &renderer, ti, 80.0..250.0, &[30.0, 60.0]) else {
+        anyhow::bail!("no viewpoint sees the red tower")
+    };
+    save(&renderer, Pose::new(vp, yaw), &cam, &format!("{out}/landmark.png"))?;
 
     // 3. A street canyon: mid-block on the longest street segment, looking along it.
     let Some(long) = map.streets.iter().max_by(|a, b| dist(a.from, a.to).total_cmp(&dist(b.from, b.to))) else {
@@ -89,15 +69,48 @@ fn main() -> anyhow::Result<()> {
     let p = [long.from[0] + 0.2 * dx, long.from[1] + 0.2 * dy, 12.0];
     save(&renderer, Pose::new(p, dy.atan2(dx)), &cam, &format!("{out}/canyon.png"))?;
 
-    // 4. The glass rotunda, if the map has one, from 60+ m.
-    if let Some(rot) = map.buildings.iter().find(|b| b.landmark.as_ref().is_some_and(|l| l.description == "the glass rotunda")) {
-        let n = rot.footprint.len() as f64;
-        let c = rot.footprint.iter().fold([0.0, 0.0], |a, p| [a[0] + p[0] / n, a[1] + p[1] / n]);
-        if let Some(&(vp, _)) = js.iter().filter(|(p, _)| dist(*p, c) > 45.0).min_by(|a, b| dist(a.0, c).total_cmp(&dist(b.0, c))) {
-            save(&renderer, Pose::new([vp[0], vp[1], 15.0], (c[1] - vp[1]).atan2(c[0] - vp[0])), &cam, &format!("{out}/rotunda.png"))?;
+    // 4. The glass rotunda, from 40-120 m.
+    if let Some(ri) = find("the glass rotunda") {
+        if let Some((vp, yaw)) = viewpoint(map, &renderer, ri, 40.0..120.0, &[8.0, 15.0]) {
+            save(&renderer, Pose::new(vp, yaw), &cam, &format!("{out}/rotunda.png"))?;
         }
     }
     Ok(())
+}
+
+/// The street point (sampled along every segment, 15 m up) nearest to
+/// building `bi` within `range` metres from which sight lines to the
+/// building's centre at each height in `zs` all reach it; with the yaw that
+/// faces it.
+fn viewpoint(
+    map: &worldfly_sim::city::CityMap,
+    r: &Renderer,
+    bi: usize,
+    range: std::ops::Range<f64>,
+    zs: &[f64],
+) -> Option<([f64; 3], f64)> {
+    let fp = &map.buildings[bi].footprint;
+    let n = fp.len() as f64;
+    let c = fp.iter().fold([0.0, 0.0], |a, p| [a[0] + p[0] / n, a[1] + p[1] / n]);
+    let mut best: Option<([f64; 3], f64)> = None;
+    for s in &map.streets {
+        for k in 0..=20 {
+            let t = k as f64 / 20.0;
+            let p = [s.from[0] + t * (s.to[0] - s.from[0]), s.from[1] + t * (s.to[1] - s.from[1]), 15.0];
+            let dd = ((p[0] - c[0]).powi(2) + (p[1] - c[1]).powi(2)).sqrt();
+            if !range.contains(&dd) || best.is_some_and(|b| b.1 <= dd) {
+                continue;
+            }
+            let sees = zs.iter().all(|z| {
+                let d = [c[0] - p[0], c[1] - p[1], z - p[2]];
+                r.index().cast_ray(p, d, 1000.0).is_some_and(|h| h.building == bi)
+            });
+            if sees {
+                best = Some((p, dd));
+            }
+        }
+    }
+    best.map(|(p, _)| (p, (c[1] - p[1]).atan2(c[0] - p[0])))
 }
 
 fn save(r: &Renderer, pose: Pose, cam: &CameraParams, path: &str) -> anyhow::Result<()> {

@@ -125,7 +125,7 @@ const LANDMARKS: [LandmarkSpec; 8] = [
     LandmarkSpec { description: "the green building", kind: LandmarkKind::Coloured, color: [40, 175, 60] },
     LandmarkSpec { description: "the orange building", kind: LandmarkKind::Coloured, color: [245, 120, 20] },
     LandmarkSpec { description: "the purple tower", kind: LandmarkKind::Tower, color: [140, 40, 190] },
-    LandmarkSpec { description: "the white dome", kind: LandmarkKind::Rotunda, color: [245, 245, 240] },
+    LandmarkSpec { description: "the white rotunda", kind: LandmarkKind::Rotunda, color: [245, 245, 240] },
 ];
 
 /// Muted facade palette (concrete, brick, sandstone, slate, glass); each
@@ -300,7 +300,7 @@ pub fn generate(name: &str, seed: u64, params: &CityParams) -> CityMap {
         .enumerate()
         .map(|(id, footprint)| ordinary_building(&mut rng, id as u32, footprint))
         .collect();
-    place_landmarks(&mut rng, params, &mut buildings, [w, d]);
+    place_landmarks(&mut rng, params, &mut buildings, &out_streets, [w, d]);
 
     CityMap {
         format_version: MAP_FORMAT_VERSION,
@@ -395,7 +395,7 @@ fn ordinary_building(rng: &mut ChaCha8Rng, id: u32, footprint: Vec<Vec2>) -> Bui
 
 /// Turns a few buildings into landmarks, spread over the map: each chosen
 /// from a different region so instructions can use them across the city.
-fn place_landmarks(rng: &mut ChaCha8Rng, p: &CityParams, buildings: &mut [Building], size: [f64; 2]) {
+fn place_landmarks(rng: &mut ChaCha8Rng, p: &CityParams, buildings: &mut [Building], streets: &[Street], size: [f64; 2]) {
     if buildings.is_empty() {
         return;
     }
@@ -415,14 +415,16 @@ fn place_landmarks(rng: &mut ChaCha8Rng, p: &CityParams, buildings: &mut [Buildi
         // Pick the candidate farthest from the landmarks already placed
         // among a few random draws: spreads them without a global search.
         let mut best: Option<(f64, usize)> = None;
-        for _ in 0..24 {
+        for _ in 0..64 {
             let i = rng.random_range(0..buildings.len());
             if buildings[i].landmark.is_some() {
                 continue;
             }
             let c = centroid(&buildings[i].footprint);
             let inside = c[0] > 40.0 && c[1] > 40.0 && c[0] < size[0] - 40.0 && c[1] < size[1] - 40.0;
-            if !inside {
+            // Only buildings on a street front: a landmark hidden in the
+            // middle of a block could never be seen from the street.
+            if !inside || !fronts_street(&buildings[i].footprint, streets, p.sidewalk) {
                 continue;
             }
             let score = used.iter().map(|u| dist(*u, c)).fold(1e9, f64::min);
@@ -463,6 +465,22 @@ fn place_landmarks(rng: &mut ChaCha8Rng, p: &CityParams, buildings: &mut [Buildi
             }
         }
     }
+}
+
+/// Whether some footprint vertex lies on the building line of a street
+/// (within half its width plus the sidewalk plus a metre of the centre line).
+fn fronts_street(footprint: &[Vec2], streets: &[Street], sidewalk: f64) -> bool {
+    streets.iter().any(|s| {
+        let reach = 0.5 * s.width + sidewalk + 1.0;
+        footprint.iter().any(|v| point_segment_distance(*v, s.from, s.to) <= reach)
+    })
+}
+
+fn point_segment_distance(p: Vec2, a: Vec2, b: Vec2) -> f64 {
+    let e = [b[0] - a[0], b[1] - a[1]];
+    let len2 = e[0] * e[0] + e[1] * e[1];
+    let t = if len2 > 0.0 { (((p[0] - a[0]) * e[0] + (p[1] - a[1]) * e[1]) / len2).clamp(0.0, 1.0) } else { 0.0 };
+    dist(p, [a[0] + t * e[0], a[1] + t * e[1]])
 }
 
 fn intersect(a0: Vec2, a1: Vec2, b0: Vec2, b1: Vec2) -> Vec2 {
@@ -603,6 +621,27 @@ mod tests {
             dx.min(dy) / dx.max(dy) > 0.01
         });
         assert!(angled.count() > 10);
+    }
+
+    #[test]
+    fn every_landmark_is_visible_from_a_street() {
+        for m in benchmark_maps() {
+            let idx = crate::spatial::CityIndex::new(&m);
+            for (bi, b) in m.buildings.iter().enumerate().filter(|(_, b)| b.landmark.is_some()) {
+                let c = centroid(&b.footprint);
+                let target_z = 0.5 * b.height.min(40.0);
+                let seen = m.streets.iter().any(|s| {
+                    (0..=10).any(|k| {
+                        let t = k as f64 / 10.0;
+                        let p = [s.from[0] + t * (s.to[0] - s.from[0]), s.from[1] + t * (s.to[1] - s.from[1]), 15.0];
+                        let d = [c[0] - p[0], c[1] - p[1], target_z - p[2]];
+                        idx.cast_ray(p, d, 1000.0).is_some_and(|h| h.building == bi)
+                    })
+                });
+                let name = b.landmark.as_ref().map(|l| l.description.clone()).unwrap_or_default();
+                assert!(seen, "{}: {name} is not visible from any street", m.name);
+            }
+        }
     }
 
     #[test]
