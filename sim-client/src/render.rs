@@ -121,6 +121,7 @@ pub struct Renderer {
 }
 
 /// What a pixel's ray meets first. `d` is the horizontal distance, metres.
+#[cfg(test)]
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub(crate) enum Surface {
     Sky,
@@ -128,6 +129,17 @@ pub(crate) enum Surface {
     /// `edge`: footprint edge (facade) index, `usize::MAX` if unknown.
     Wall { building: usize, edge: usize, d: f64 },
     Roof { building: usize, d: f64 },
+}
+
+/// A run of consecutive rows of one column that see the same kind of
+/// surface (see [`Renderer::column_runs`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Run {
+    Sky,
+    Ground,
+    /// The facade `edge` of `building`, at horizontal distance `d`.
+    Wall { building: usize, edge: usize, d: f64 },
+    Roof { building: usize },
 }
 
 /// One footprint crossed by a column's horizontal ray.
@@ -286,32 +298,61 @@ impl Renderer {
 
     fn render_column(&self, pose: &Pose, rays: &Rays, px: usize, scratch: &mut Scratch, col: &mut [u8]) {
         let o = pose.position;
+        let oz = o[2].max(1e-3);
         let dir = rays.col_dir[px];
         let len = rays.col_len[px];
-        let mut cache = None;
-        self.column_surfaces(o, dir, len, &rays.row_v, scratch, |py, surf| {
-            let v = rays.row_v[py];
-            let k = v / len;
-            let c = self.shade(o, dir, k, surf, &mut cache);
-            let p = py * 3;
-            col[p] = c[0];
-            col[p + 1] = c[1];
-            col[p + 2] = c[2];
+        let row_v = &rays.row_v;
+        let hz = self.sky_horizon;
+        let put = |col: &mut [u8], py: usize, c: [u8; 3]| {
+            col[py * 3..py * 3 + 3].copy_from_slice(&c);
+        };
+        let fogged = |color: [f32; 3], f: f32| to_u8([0, 1, 2].map(|c| hz[c] + (color[c] - hz[c]) * f));
+        self.column_runs(o, dir, len, row_v, scratch, |lo, hi, run| match run {
+            Run::Sky => {
+                for py in lo..=hi {
+                    put(col, py, self.sky_pixel(row_v[py] / len));
+                }
+            }
+            Run::Ground => {
+                for py in lo..=hi {
+                    let d = -oz / (row_v[py] / len);
+                    let c = self.ground.sample(o[0] + d * dir[0], o[1] + d * dir[1]);
+                    put(col, py, fogged(c, self.fog(d as f32)));
+                }
+            }
+            Run::Wall { building, edge, d } => {
+                let f = self.facade(building, edge, o, dir, d);
+                for py in lo..=hi {
+                    let z = oz + (row_v[py] / len) * d;
+                    put(col, py, fogged(self.wall_pixel(building, &f, z), f.fog));
+                }
+            }
+            Run::Roof { building } => {
+                let hb = self.index.prisms[building].height;
+                let lit = 0.55 + 0.45 * self.sun[2] as f32;
+                let roof = self.looks[building].roof.map(|v| v * lit);
+                for py in lo..=hi {
+                    let d = (hb - oz) / (row_v[py] / len);
+                    put(col, py, fogged(roof, self.fog(d as f32)));
+                }
+            }
         });
     }
 
-    /// Classifies every pixel of one column (rows `row_v`, top first) by the
-    /// first surface its ray meets and calls `emit(row, surface)` once per
-    /// row. `dir` is the unit horizontal direction, `len = |(1, u)|`, so the
-    /// ray slope of row `r` is `row_v[r] / len`.
-    fn column_surfaces(
+    /// Classifies the pixels of one column (rows `row_v`, top first) by the
+    /// first surface their rays meet, as runs of consecutive rows:
+    /// `emit(lo, hi, run)` covers rows `lo..=hi`, every row exactly once.
+    /// `dir` is the unit horizontal direction, `len = |(1, u)|`, so the ray
+    /// slope of row `r` is `row_v[r] / len`; slopes grow from the bottom row
+    /// up, which is why each footprint is a ground, wall, roof sequence.
+    fn column_runs(
         &self,
         o: [f64; 3],
         dir: [f64; 2],
         len: f64,
         row_v: &[f64],
         scratch: &mut Scratch,
-        mut emit: impl FnMut(usize, Surface),
+        mut emit: impl FnMut(usize, usize, Run),
     ) {
         // A camera at or below the ground still renders (as if just above).
         let oz = o[2].max(1e-3);
@@ -320,14 +361,6 @@ impl Renderer {
         let slope = |py: usize| row_v[py] / len;
         // Sweep upwards: `next` is the lowest row not yet assigned.
         let mut next: isize = h as isize - 1;
-        let ground_or_sky = |py: usize, emit: &mut dyn FnMut(usize, Surface)| {
-            let k = slope(py);
-            if k < 0.0 {
-                emit(py, Surface::Ground { d: -oz / k });
-            } else {
-                emit(py, Surface::Sky);
-            }
-        };
         scratch.stamp = scratch.stamp.wrapping_add(1);
         if scratch.stamp == 0 {
             scratch.seen.iter_mut().for_each(|s| *s = 0);
@@ -339,28 +372,27 @@ impl Renderer {
         let prisms = &self.index.prisms;
         let seen = &mut scratch.seen;
         let pending = &mut scratch.pending;
-        let emit_span = |s: &Span, next: &mut isize, emit: &mut dyn FnMut(usize, Surface)| {
-            let hb = prisms[s.building as usize].height;
+        // Advances `next` upwards while `cond(slope)` holds; emits the run.
+        let advance = |next: &mut isize, cond: &dyn Fn(f64) -> bool, run: Run, emit: &mut dyn FnMut(usize, usize, Run)| {
+            let start = *next;
+            while *next >= 0 && cond(slope(*next as usize)) {
+                *next -= 1;
+            }
+            if *next < start {
+                emit((*next + 1) as usize, start as usize, run);
+            }
+        };
+        let emit_span = |s: &Span, next: &mut isize, emit: &mut dyn FnMut(usize, usize, Run)| {
+            let b = s.building as usize;
+            let hb = prisms[b].height;
             let d_in = s.d_in.max(1e-3);
             let d_out = s.d_out.max(d_in);
             let bottom = -oz / d_in;
             let wall_top = (hb - oz) / d_in;
             let top = wall_top.max((hb - oz) / d_out);
-            while *next >= 0 {
-                let py = *next as usize;
-                let k = slope(py);
-                if k >= top {
-                    break;
-                }
-                if k < bottom {
-                    emit(py, Surface::Ground { d: -oz / k });
-                } else if k <= wall_top {
-                    emit(py, Surface::Wall { building: s.building as usize, edge: s.edge, d: d_in });
-                } else {
-                    emit(py, Surface::Roof { building: s.building as usize, d: (hb - oz) / k });
-                }
-                *next -= 1;
-            }
+            advance(next, &|k| k < top && k < bottom, Run::Ground, emit);
+            advance(next, &|k| k < top && k <= wall_top, Run::Wall { building: b, edge: s.edge, d: d_in }, emit);
+            advance(next, &|k| k < top, Run::Roof { building: b }, emit);
         };
         self.index.walk_cells(o2, dir, f64::INFINITY, |items, _t_in, t_out| {
             for &i in items {
@@ -399,10 +431,8 @@ impl Renderer {
         while let Some(s) = pending.pop() {
             emit_span(&s, &mut next, &mut emit);
         }
-        while next >= 0 {
-            ground_or_sky(next as usize, &mut emit);
-            next -= 1;
-        }
+        advance(&mut next, &|k| k < 0.0, Run::Ground, &mut emit);
+        advance(&mut next, &|_| true, Run::Sky, &mut emit);
     }
 
     #[inline]
@@ -419,41 +449,10 @@ impl Renderer {
         [0, 1, 2].map(|c| self.sky_horizon[c] + (self.sky_zenith[c] - self.sky_horizon[c]) * t)
     }
 
-    /// Colour of one pixel: surface colour, lit, then fogged towards the
-    /// horizon colour. Fog uses the *horizontal* distance `d`: for a camera
-    /// 10-20 m up it is within a few percent of the 3D distance for anything
-    /// far enough to be visibly fogged, and it is constant along a wall
-    /// column, so it is computed once per facade run.
-    #[inline(always)]
-    fn shade(&self, o: [f64; 3], dir: [f64; 2], k: f64, surf: Surface, cache: &mut Option<(usize, usize, u64, Facade)>) -> [u8; 3] {
-        let (color, f) = match surf {
-            Surface::Sky => return self.sky_pixel(k),
-            Surface::Ground { d } => {
-                let x = o[0] + d * dir[0];
-                let y = o[1] + d * dir[1];
-                (self.ground.sample(x, y), self.fog(d as f32))
-            }
-            Surface::Wall { building, edge, d } => {
-                let key = (building, edge, d.to_bits());
-                let f = match cache {
-                    Some((b, e, dd, f)) if (*b, *e, *dd) == key => *f,
-                    _ => {
-                        let f = self.facade(building, edge, o, dir, d);
-                        *cache = Some((key.0, key.1, key.2, f));
-                        f
-                    }
-                };
-                (self.wall_pixel(building, &f, o[2].max(1e-3) + k * d), f.fog)
-            }
-            Surface::Roof { building, d } => {
-                let lk = &self.looks[building];
-                let lit = 0.55 + 0.45 * self.sun[2] as f32;
-                (lk.roof.map(|v| v * lit), self.fog(d as f32))
-            }
-        };
-        let hz = self.sky_horizon;
-        to_u8([0, 1, 2].map(|c| hz[c] + (color[c] - hz[c]) * f))
-    }
+    // Fog uses the *horizontal* distance: for a camera 10-20 m up it is
+    // within a few percent of the 3D distance for anything far enough to be
+    // visibly fogged, and it is constant along a wall column, so it is
+    // computed once per facade run.
 
     /// Sky colour for ray slope `k`, from a lookup table of [`Self::sky`].
     #[inline(always)]
@@ -536,11 +535,26 @@ impl Renderer {
         let rays = Rays::new(pose, cam);
         let mut out = vec![Surface::Sky; w * h];
         let mut scratch = Scratch::new(self.looks.len());
+        let oz = pose.position[2].max(1e-3);
+        let mut count = vec![0u32; w * h];
         for px in 0..w {
-            self.column_surfaces(pose.position, rays.col_dir[px], rays.col_len[px], &rays.row_v, &mut scratch, |py, s| {
-                out[py * w + px] = s;
+            let len = rays.col_len[px];
+            self.column_runs(pose.position, rays.col_dir[px], len, &rays.row_v, &mut scratch, |lo, hi, run| {
+                for py in lo..=hi {
+                    let k = rays.row_v[py] / len;
+                    count[py * w + px] += 1;
+                    out[py * w + px] = match run {
+                        Run::Sky => Surface::Sky,
+                        Run::Ground => Surface::Ground { d: -oz / k },
+                        Run::Wall { building, edge, d } => Surface::Wall { building, edge, d },
+                        Run::Roof { building } => {
+                            Surface::Roof { building, d: (self.index.prisms[building].height - oz) / k }
+                        }
+                    };
+                }
             });
         }
+        assert!(count.iter().all(|c| *c == 1), "every pixel is emitted exactly once");
         out
     }
 }
