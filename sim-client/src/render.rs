@@ -501,6 +501,7 @@ impl Renderer {
         }
     }
 
+    #[inline(always)]
     fn wall_pixel(&self, building: usize, f: &Facade, z: f64) -> [f32; 3] {
         let lk = &self.looks[building];
         // Darker near the ground (cheap ambient occlusion of the canyon).
