@@ -39,8 +39,15 @@ pub struct ExpertParams {
     pub goal_tolerance: f64,
     /// Duplicate-detection cell size in the ground plane, metres.
     pub cell: f64,
-    /// Cost added per action (metres); breaks ties towards fewer actions.
+    /// Cost added per action (metres); breaks ties towards fewer actions (one 9 m
+    /// step over three 3 m steps) and counts turns, which fly no distance.
     pub tie_break: f64,
+    /// Planning cost per metre of sideways (and vertical) flight relative to
+    /// forward flight. Above 1 so the demonstration looks where it flies: a
+    /// sideways move is as long as a forward one, and without a penalty the
+    /// search happily crabs 100 m along a street with the camera on a wall.
+    /// The reported length stays the true metres flown.
+    pub sideways_cost: f64,
     /// Give up after this many expansions (the episode is then discarded).
     pub max_expansions: usize,
     /// Whether Up/Down are edges. Episodes keep start and goal at one altitude;
@@ -61,7 +68,8 @@ impl Default for ExpertParams {
         ExpertParams {
             goal_tolerance: 3.0,
             cell: 1.0,
-            tie_break: 0.01,
+            tie_break: 0.1,
+            sideways_cost: 1.5,
             max_expansions: 400_000,
             allow_vertical: false,
             heuristic_weight: 1.2,
@@ -282,7 +290,11 @@ pub fn plan(
                 }
             };
             let step_len = dist3(pose.position, next.position);
-            let ng = g + step_len + params.tie_break;
+            let factor = match a {
+                Primitive::Left3m | Primitive::Right3m | Primitive::Up3m | Primitive::Down3m => params.sideways_cost,
+                _ => 1.0,
+            };
+            let ng = g + factor * step_len + params.tie_break;
             let kk = key(&next);
             if best.get(&kk).is_some_and(|&b| b <= ng) {
                 continue;

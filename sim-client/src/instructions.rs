@@ -62,7 +62,7 @@ pub fn nearest_street(map: &CityMap, p: [f64; 2], radius: f64) -> Option<String>
 
 /// Turns separated by less than this much flying are one manoeuvre: the lattice
 /// expert often turns 30 degrees, moves a step, and turns again.
-const TURN_MERGE_METRES: f64 = 20.0;
+const TURN_MERGE_METRES: f64 = 30.0;
 /// Fly legs shorter than this are not worth a phrase.
 const MIN_FLY_METRES: f64 = 10.0;
 
@@ -155,10 +155,15 @@ pub fn cues(route: &RouteSketch<'_>) -> Vec<Cue> {
     if last_fly >= MIN_FLY_METRES {
         out.push(Cue::Fly { metres: last_fly, junctions_passed: junctions_along(&junctions, leg_start, goal_xy, start_xy) });
     }
-    // The goal's street: the one under the last stretch before the goal (the
-    // nearest centre-line to the goal itself may be the cross street at the end).
-    let before_goal = (0..poses.len()).rev().map(xy).find(|p| dist2(*p, goal_xy) >= 20.0).unwrap_or(start_xy);
-    let probe = [(before_goal[0] + goal_xy[0]) / 2.0, (before_goal[1] + goal_xy[1]) / 2.0];
+    // The goal's street: the one under the route's last graph edge (the nearest
+    // centre-line to the goal itself may be the cross street at the end).
+    let probe = match route.nodes.len() {
+        n if n >= 2 => {
+            let (a, b) = (graph.nodes[route.nodes[n - 2]].position, graph.nodes[route.nodes[n - 1]].position);
+            [(a[0] + b[0]) / 2.0, (a[1] + b[1]) / 2.0]
+        }
+        _ => goal_xy,
+    };
     out.push(Cue::Goal { landmark: nearest_landmark(map, goal_xy, 50.0), street: nearest_street(map, probe, 15.0) });
     out
 }

@@ -203,7 +203,16 @@ fn load_benchmark() -> Result<Benchmark> {
 fn split_episodes(bench: &Benchmark, split: Split, seed: u64, limit: Option<usize>) -> Result<Vec<Episode>> {
     let t = Instant::now();
     let count = Benchmark::default_count(split);
-    let mut eps = bench.generate(split, seed, count).with_context(|| format!("generating split {split}"))?;
+    let bar = ProgressBar::new(count as u64);
+    bar.set_style(
+        ProgressStyle::with_template("generating {msg}: {bar:40} {pos}/{len} episodes [{elapsed_precise} < {eta}]")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    bar.set_message(split.name());
+    let mut eps = bench
+        .generate_with_progress(split, seed, count, &|done, _| bar.set_position(done as u64))
+        .with_context(|| format!("generating split {split}"))?;
+    bar.finish_and_clear();
     if let Some(n) = limit {
         eps.truncate(n);
     }

@@ -172,11 +172,29 @@ impl Benchmark {
 
     /// Generate `count` episodes of `split` with `seed`.
     pub fn generate(&self, split: Split, seed: u64, count: usize) -> Result<Vec<Episode>, SplitError> {
-        let exclude = if split == Split::Train { self.generate(Split::Easy, seed, self.easy_episodes)? } else { Vec::new() };
-        self.generate_excluding(split, seed, count, &exclude)
+        self.generate_with_progress(split, seed, count, &|_, _| {})
     }
 
-    fn generate_excluding(&self, split: Split, seed: u64, count: usize, exclude: &[Episode]) -> Result<Vec<Episode>, SplitError> {
+    /// As [`Benchmark::generate`], calling `progress(accepted, count)` after each batch.
+    pub fn generate_with_progress(
+        &self,
+        split: Split,
+        seed: u64,
+        count: usize,
+        progress: &(dyn Fn(usize, usize) + Sync),
+    ) -> Result<Vec<Episode>, SplitError> {
+        let exclude = if split == Split::Train { self.generate(Split::Easy, seed, self.easy_episodes)? } else { Vec::new() };
+        self.generate_excluding(split, seed, count, &exclude, progress)
+    }
+
+    fn generate_excluding(
+        &self,
+        split: Split,
+        seed: u64,
+        count: usize,
+        exclude: &[Episode],
+        progress: &(dyn Fn(usize, usize) + Sync),
+    ) -> Result<Vec<Episode>, SplitError> {
         let pool = self.split_intersections(split);
         let max_candidates = count.saturating_mul(20).max(200);
         let batch = 64usize;
@@ -200,6 +218,7 @@ impl Benchmark {
                     out.push(e);
                 }
             }
+            progress(out.len(), count);
         }
         if out.len() < count {
             return Err(SplitError::CouldNotFill { split, wanted: count, got: out.len(), tried: next });
@@ -238,6 +257,25 @@ mod tests {
         b.sampling.max_route = 150.0;
         b.easy_episodes = 6;
         b
+    }
+
+    #[test]
+    fn the_canonical_partition_has_the_paper_counts() {
+        let b = Benchmark::canonical().unwrap();
+        assert_eq!(b.train_intersections.len(), TRAIN_INTERSECTIONS);
+        assert_eq!(b.hard_intersections.len(), HARD_INTERSECTIONS);
+        let hard_map = crate::citygen::HARD_MAP_NAME;
+        assert!(b.train_intersections.iter().all(|&i| b.intersections[i].map != hard_map));
+        assert!(b.hard_intersections.iter().all(|&i| b.intersections[i].map == hard_map));
+        // Every training map contributes (round-robin), and ids are unique.
+        for name in crate::citygen::TRAIN_MAP_NAMES {
+            assert!(b.train_intersections.iter().filter(|&&i| b.intersections[i].map == name).count() >= 20, "{name}");
+        }
+        let mut ids = b.train_intersections.clone();
+        ids.extend(&b.hard_intersections);
+        ids.sort();
+        ids.dedup();
+        assert_eq!(ids.len(), TRAIN_INTERSECTIONS + HARD_INTERSECTIONS);
     }
 
     #[test]
