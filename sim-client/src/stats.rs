@@ -139,7 +139,7 @@ fn bar_chart(path: &Path, title: &str, x_label: &str, labels: &[String], counts:
     let mut chart = ChartBuilder::on(&root)
         .caption(title, ("sans-serif", 24))
         .margin(12)
-        .x_label_area_size(if labels.iter().any(|l| l.len() > 4) { 90 } else { 40 })
+        .x_label_area_size(45)
         .y_label_area_size(50)
         .build_cartesian_2d((0..n).into_segmented(), 0..(max + max / 10 + 1))
         .map_err(|e| err(&e))?;
@@ -154,11 +154,51 @@ fn bar_chart(path: &Path, title: &str, x_label: &str, labels: &[String], counts:
             SegmentValue::CenterOf(k) | SegmentValue::Exact(k) => labels_owned.get(*k).cloned().unwrap_or_default(),
             SegmentValue::Last => String::new(),
         })
-        .x_label_style(("sans-serif", 13).into_font().transform(FontTransform::Rotate90))
+        .x_label_style(("sans-serif", 13).into_font())
         .draw()
         .map_err(|e| err(&e))?;
     chart
         .draw_series(BarSeries::vertical(&chart).style(RGBColor(60, 110, 190).filled()).margin(2).data(counts.iter().enumerate().map(|(k, c)| (k, *c))))
+        .map_err(|e| err(&e))?;
+    root.present().map_err(|e| err(&e))?;
+    Ok(())
+}
+
+/// Horizontal bars with the labels (words) on the y axis, most frequent on top.
+fn word_chart(path: &Path, title: &str, words: &[String], counts: &[usize]) -> Result<(), StatsError> {
+    let err = |e: &dyn std::fmt::Display| StatsError::Plot { path: path.to_path_buf(), message: e.to_string() };
+    let root = BitMapBackend::new(path, (700, 40 + 22 * words.len().max(1) as u32)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(&e))?;
+    let max = counts.iter().copied().max().unwrap_or(1).max(1);
+    let n = counts.len().max(1);
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 24))
+        .margin(12)
+        .x_label_area_size(35)
+        .y_label_area_size(110)
+        .build_cartesian_2d(0..(max + max / 10 + 1), (0..n).into_segmented())
+        .map_err(|e| err(&e))?;
+    let labels = words.to_vec();
+    chart
+        .configure_mesh()
+        .disable_y_mesh()
+        .x_desc("count")
+        .y_labels(n)
+        .y_label_formatter(&|v| match v {
+            // Row 0 is at the bottom: put the most frequent word on top.
+            SegmentValue::CenterOf(k) | SegmentValue::Exact(k) => labels.get(n - 1 - *k).cloned().unwrap_or_default(),
+            SegmentValue::Last => String::new(),
+        })
+        .y_label_style(("sans-serif", 14).into_font())
+        .draw()
+        .map_err(|e| err(&e))?;
+    chart
+        .draw_series(
+            BarSeries::horizontal(&chart)
+                .style(RGBColor(60, 110, 190).filled())
+                .margin(2)
+                .data(counts.iter().enumerate().map(|(k, c)| (n - 1 - k, *c))),
+        )
         .map_err(|e| err(&e))?;
     root.present().map_err(|e| err(&e))?;
     Ok(())
@@ -186,7 +226,7 @@ pub fn write_stats(episodes: &[Episode], split: Split, dir: &Path) -> Result<Spl
         &s.word_count_histogram.counts,
     )?;
     let (words, counts): (Vec<String>, Vec<usize>) = s.top_words.iter().cloned().unzip();
-    bar_chart(&dir.join("top_words.png"), &format!("{split}: most frequent words"), "", &words, &counts)?;
+    word_chart(&dir.join("top_words.png"), &format!("{split}: most frequent words"), &words, &counts)?;
     let path = dir.join("stats.json");
     let text = serde_json::to_string_pretty(&s).map_err(|source| StatsError::Json { path: path.clone(), source })?;
     std::fs::write(&path, text).map_err(|source| StatsError::Io { path: path.clone(), source })?;
