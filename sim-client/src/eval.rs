@@ -227,6 +227,11 @@ pub fn read_records(path: &Path) -> Result<Vec<EpisodeRecord>, EvalError> {
     Ok(out)
 }
 
+/// Progress callback: (episodes recorded, episodes in the split, the new record).
+pub type ProgressFn<'a> = dyn Fn(usize, usize, &EpisodeRecord) + Sync + 'a;
+/// The kinematics and (optional) camera of an episode's map; `None` for an unknown map.
+pub type WorldFn<'w> = dyn Fn(&Episode) -> Option<(Kinematics<'w>, Option<&'w dyn Camera>)> + 'w;
+
 /// Where and how to evaluate a split.
 pub struct EvalRun<'a> {
     pub split: &'a str,
@@ -234,7 +239,7 @@ pub struct EvalRun<'a> {
     pub out_dir: Option<&'a Path>,
     pub resume: bool,
     /// Called after each episode with (done, total, record).
-    pub progress: Option<&'a (dyn Fn(usize, usize, &EpisodeRecord) + Sync)>,
+    pub progress: Option<&'a ProgressFn<'a>>,
 }
 
 /// Evaluate `episodes` with `policy`. `world(episode)` gives the kinematics and
@@ -244,7 +249,7 @@ pub fn run_split<'w>(
     run: &EvalRun<'_>,
     policy: &mut dyn Policy,
     episodes: &[Episode],
-    world: &dyn Fn(&Episode) -> Option<(Kinematics<'w>, Option<&'w dyn Camera>)>,
+    world: &WorldFn<'w>,
 ) -> Result<Summary, EvalError> {
     let mut records: Vec<EpisodeRecord> = Vec::new();
     let mut writer: Option<(PathBuf, File)> = None;

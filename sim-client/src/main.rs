@@ -221,6 +221,8 @@ fn split_episodes(bench: &Benchmark, split: Split, seed: u64, limit: Option<usiz
 }
 
 fn evaluate(args: EvalArgs) -> Result<()> {
+    // Written as a negation on purpose: NaN must be refused too.
+    #[allow(clippy::neg_cmp_op_on_partial_ord)]
     if !(args.success_radius > 0.0) {
         bail!("--success-radius must be positive, got {}", args.success_radius);
     }
