@@ -467,3 +467,62 @@ mod tests {
         assert_eq!(on_disk, full);
     }
 }
+
+#[cfg(test)]
+mod city_tests {
+    use super::*;
+    use crate::citygen::{generate, CityParams};
+    use crate::spatial::CityIndex;
+    use crate::uav::DEFAULT_SAFETY_MARGIN;
+
+    /// Always flies forward 9 m.
+    struct Straight;
+    impl Policy for Straight {
+        fn name(&self) -> &str {
+            "straight"
+        }
+        fn needs_frames(&self) -> bool {
+            false
+        }
+        fn reset(&mut self, _: &Episode) -> Result<(), PolicyError> {
+            Ok(())
+        }
+        fn act(&mut self, _: &Observation<'_>) -> Result<ActionChunk, PolicyError> {
+            Ok(ActionChunk::Primitives(vec![Primitive::Forward9m]))
+        }
+    }
+
+    #[test]
+    fn flying_into_a_generated_city_ends_in_a_collision_with_a_building() {
+        let map = generate("c", 3, &CityParams { size: [300.0, 300.0], ..CityParams::default() });
+        let index = CityIndex::new(&map);
+        let kin = Kinematics::new(&index, DEFAULT_SAFETY_MARGIN);
+        // From the middle of a street, fly across it (perpendicular): a facade is
+        // at most half a block away.
+        let s = &map.streets[map.streets.len() / 2];
+        let mid = [(s.from[0] + s.to[0]) / 2.0, (s.from[1] + s.to[1]) / 2.0];
+        let along = (s.to[1] - s.from[1]).atan2(s.to[0] - s.from[0]);
+        let ep = Episode {
+            id: "easy-0000".into(),
+            split: crate::episodes::Split::Easy,
+            map: "c".into(),
+            intersection: 0,
+            start: Pose::new([mid[0], mid[1], 9.0], along + std::f64::consts::FRAC_PI_2),
+            goal: [0.0, 0.0, 9.0],
+            instruction: String::new(),
+            instruction_phrases: vec![],
+            expert_actions: vec![Primitive::Stop],
+            expert_length: 100.0,
+        };
+        let r = run_episode(&mut Straight, &ep, kin, None, EvalConfig::default()).unwrap();
+        assert_eq!(r.ended_by, EndedBy::Collision);
+        assert!(r.steps < 20, "{}", r.steps);
+        // Every recorded position is clear of buildings; one more step is not.
+        for p in &r.positions {
+            assert!(!index.segment_collides(*p, *p, DEFAULT_SAFETY_MARGIN));
+        }
+        let last = *r.positions.last().unwrap();
+        let next = crate::uav::apply(Pose::new(last, ep.start.yaw), Primitive::Forward9m);
+        assert!(index.segment_collides(last, next.position, DEFAULT_SAFETY_MARGIN));
+    }
+}
