@@ -1,5 +1,35 @@
-//! `worldfly-server` entry point. Not yet implemented: see issue 6.
-fn main() {
-    eprintln!("worldfly-server: not yet implemented (issue 6)");
-    std::process::exit(2);
+//! `worldfly-server`: see `worldfly-server --help` and the README.
+
+use clap::Parser;
+use worldfly_server::{init_logging, start, ServerArgs};
+
+#[tokio::main]
+async fn main() -> anyhow::Result<()> {
+    let args = ServerArgs::parse();
+    init_logging(args.log_format);
+    let server = start(args).await?;
+    // Scripts and tests read these lines to find the bound ports.
+    println!("worldfly-server listening on {} (metrics on http://{}/metrics)", server.grpc_addr, server.metrics_addr);
+    tracing::info!(grpc = %server.grpc_addr, metrics = %server.metrics_addr, "listening; loading model");
+
+    let mut sigterm = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
+    tokio::select! {
+        r = server.ready() => {
+            if let Err(e) = r {
+                tracing::error!(error = %e, "model failed to load");
+                return Err(e);
+            }
+            println!("worldfly-server ready");
+        }
+        _ = tokio::signal::ctrl_c() => { server.shutdown(); return server.wait().await; }
+        _ = sigterm.recv() => { server.shutdown(); return server.wait().await; }
+    }
+    tokio::select! {
+        _ = tokio::signal::ctrl_c() => tracing::info!("SIGINT"),
+        _ = sigterm.recv() => tracing::info!("SIGTERM"),
+    }
+    server.shutdown();
+    server.wait().await?;
+    tracing::info!("drained; bye");
+    Ok(())
 }

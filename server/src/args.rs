@@ -1,0 +1,96 @@
+//! Command-line flags; every flag is also an environment variable.
+
+use std::{net::SocketAddr, path::PathBuf};
+
+use clap::{Parser, ValueEnum};
+
+/// Where the bundled default model lives, relative to the repository root.
+pub const DEFAULT_MODEL_DIR: &str = "models/worldfly-small";
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum LogFormat {
+    Text,
+    Json,
+}
+
+#[derive(Debug, Clone, Parser)]
+#[command(name = "worldfly-server", version, about = "WorldFly gRPC planner: Plan(instruction, last frames) -> action chunk (+ imagined frames)")]
+pub struct ServerArgs {
+    /// Model directory (config.json, model.safetensors, tokenizer.json).
+    #[arg(long, env = "WORLDFLY_MODEL", default_value = DEFAULT_MODEL_DIR)]
+    pub model: PathBuf,
+    /// gRPC listen address. Loopback by default; port 0 picks a free port
+    /// (the bound address is printed on stdout).
+    #[arg(long, env = "WORLDFLY_ADDR", default_value = "127.0.0.1:50051")]
+    pub addr: SocketAddr,
+    /// Prometheus `/metrics` listen address.
+    #[arg(long, env = "WORLDFLY_METRICS_ADDR", default_value = "127.0.0.1:9464")]
+    pub metrics_addr: SocketAddr,
+    /// `cpu` or `cuda:N` (CUDA needs a build with `--features cuda`).
+    #[arg(long, env = "WORLDFLY_DEVICE", default_value = "cpu")]
+    pub device: String,
+    /// Weights dtype: f32 (CPU default), bf16 or f16 (GPU).
+    #[arg(long, env = "WORLDFLY_DTYPE", default_value = "f32")]
+    pub dtype: String,
+    /// Default Euler steps when a request gives none (default: the model config's).
+    #[arg(long, env = "WORLDFLY_DENOISING_STEPS")]
+    pub denoising_steps: Option<u32>,
+    /// Largest accepted per-request denoising step count.
+    #[arg(long, env = "WORLDFLY_MAX_DENOISING_STEPS", default_value_t = 200)]
+    pub max_denoising_steps: u32,
+    /// Most Plans computed together in one model batch.
+    #[arg(long, env = "WORLDFLY_MAX_BATCH_SIZE", default_value_t = 8)]
+    pub max_batch_size: usize,
+    /// Most Plans waiting for the model; beyond it RESOURCE_EXHAUSTED at once.
+    #[arg(long, env = "WORLDFLY_MAX_QUEUE", default_value_t = 64)]
+    pub max_queue: usize,
+    /// How long the oldest waiting Plan may wait for company before its batch runs.
+    #[arg(long, env = "WORLDFLY_BATCH_WAIT_MS", default_value_t = 5)]
+    pub batch_wait_ms: u64,
+    /// Require `authorization: Bearer <key>` on Planner calls.
+    #[arg(long, env = "WORLDFLY_API_KEY", hide_env_values = true)]
+    pub api_key: Option<String>,
+    /// PEM certificate chain for TLS (with --tls-key).
+    #[arg(long, env = "WORLDFLY_TLS_CERT", requires = "tls_key")]
+    pub tls_cert: Option<PathBuf>,
+    /// PEM private key for TLS (with --tls-cert).
+    #[arg(long, env = "WORLDFLY_TLS_KEY", requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
+    /// Seconds to finish in-flight Plans after SIGTERM/SIGINT before exiting.
+    #[arg(long, env = "WORLDFLY_DRAIN_TIMEOUT", default_value_t = 30.0)]
+    pub drain_timeout: f64,
+    /// Seconds between flipping health to NOT_SERVING and refusing new calls at
+    /// shutdown, so load balancers and probes can move traffic away first.
+    #[arg(long, env = "WORLDFLY_SHUTDOWN_GRACE", default_value_t = 1.0)]
+    pub shutdown_grace: f64,
+    /// Log format.
+    #[arg(long, env = "WORLDFLY_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
+    pub log_format: LogFormat,
+    /// Instruction-embedding cache entries.
+    #[arg(long, env = "WORLDFLY_TEXT_CACHE", default_value_t = 256)]
+    pub text_cache_size: usize,
+    /// Frame-latent cache entries.
+    #[arg(long, env = "WORLDFLY_FRAME_CACHE", default_value_t = 2048)]
+    pub frame_cache_size: usize,
+    /// Largest accepted / sent gRPC message, MiB.
+    #[arg(long, env = "WORLDFLY_MAX_MESSAGE_MIB", default_value_t = 16)]
+    pub max_message_mib: usize,
+    /// Largest accepted frame width or height, pixels.
+    #[arg(long, env = "WORLDFLY_MAX_FRAME_SIDE", default_value_t = 2048)]
+    pub max_frame_side: u32,
+    /// Largest accepted instruction, UTF-8 bytes.
+    #[arg(long, env = "WORLDFLY_MAX_INSTRUCTION_BYTES", default_value_t = 8192)]
+    pub max_instruction_bytes: usize,
+    /// Skip the warm-up Plan before reporting SERVING (tests only).
+    #[arg(long, env = "WORLDFLY_NO_WARMUP", hide = true)]
+    pub no_warmup: bool,
+}
+
+impl ServerArgs {
+    /// Arguments with every default, for a model directory (tests, benches).
+    pub fn for_model(model: impl Into<PathBuf>) -> Self {
+        let mut args = ServerArgs::parse_from(["worldfly-server"]);
+        args.model = model.into();
+        args
+    }
+}

@@ -1,0 +1,346 @@
+//! The bounded request queue and the dedicated model thread that drains it in
+//! batches.
+//!
+//! Handlers `submit` validated jobs; the queue is bounded, and a full queue is
+//! answered at once with RESOURCE_EXHAUSTED rather than letting latency grow
+//! without limit. One OS thread (never a runtime worker) owns the [`Backend`]
+//! and loops: take the oldest job, wait at most `batch_wait` (counted from that
+//! job's arrival) for company with the same denoising step count, up to
+//! `max_batch_size`, drop jobs whose client went away or whose deadline passed,
+//! run the batch, reply through each job's oneshot channel.
+
+use std::{
+    collections::VecDeque,
+    panic::AssertUnwindSafe,
+    sync::{Arc, Condvar, Mutex, MutexGuard},
+    thread::JoinHandle,
+    time::{Duration, Instant},
+};
+
+use image::RgbImage;
+use tokio::sync::oneshot;
+
+use crate::{error::PlanError, validate::PlanJob};
+
+/// The model, as the batcher sees it.
+pub trait Backend: Send + 'static {
+    /// Plans for jobs that share one denoising step count, in order. A failure
+    /// of one job must not fail the others where that can be avoided.
+    fn run_batch(&mut self, jobs: &[PlanJob]) -> Vec<Result<PlanResult, PlanError>>;
+}
+
+/// What the model computed for one job.
+#[derive(Debug, Clone, Default)]
+pub struct PlanResult {
+    /// K continuous 8-dim action vectors, un-normalised.
+    pub actions: Vec<[f32; 8]>,
+    /// K imagined future frames, if the job asked for them.
+    pub future_frames: Vec<RgbImage>,
+    pub text_ms: f64,
+    pub encode_ms: f64,
+    pub denoise_ms: f64,
+    pub decode_ms: f64,
+    pub instruction_truncated: bool,
+    pub instruction_tokens: u32,
+}
+
+/// The answer to one submitted job.
+#[derive(Debug)]
+pub struct Reply {
+    pub result: Result<PlanResult, PlanError>,
+    /// From submission until its batch started computing.
+    pub queue_ms: f64,
+    /// Jobs computed together with this one (including it).
+    pub batch_size: usize,
+}
+
+#[derive(Debug, Clone)]
+pub struct BatchConfig {
+    pub max_batch_size: usize,
+    pub max_queue: usize,
+    pub batch_wait: Duration,
+}
+
+struct Pending {
+    job: PlanJob,
+    enqueued: Instant,
+    deadline: Option<Instant>,
+    reply: oneshot::Sender<Reply>,
+}
+
+struct State {
+    queue: VecDeque<Pending>,
+    closed: bool,
+}
+
+struct Shared {
+    state: Mutex<State>,
+    wake: Condvar,
+    config: BatchConfig,
+}
+
+impl Shared {
+    /// A poisoned lock only means a panic happened while it was held; the queue
+    /// itself is still consistent (every mutation is a single push/remove).
+    fn lock(&self) -> MutexGuard<'_, State> {
+        self.state.lock().unwrap_or_else(|p| p.into_inner())
+    }
+}
+
+/// Handle used by request handlers. Cheap to clone.
+#[derive(Clone)]
+pub struct Batcher {
+    shared: Arc<Shared>,
+}
+
+impl Batcher {
+    /// Start the model thread.
+    pub fn start<B: Backend>(backend: B, config: BatchConfig) -> std::io::Result<(Batcher, JoinHandle<()>)> {
+        let config = BatchConfig { max_batch_size: config.max_batch_size.max(1), ..config };
+        let shared = Arc::new(Shared {
+            state: Mutex::new(State { queue: VecDeque::new(), closed: false }),
+            wake: Condvar::new(),
+            config,
+        });
+        let worker_shared = shared.clone();
+        let handle =
+            std::thread::Builder::new().name("worldfly-model".into()).spawn(move || run_worker(worker_shared, backend))?;
+        Ok((Batcher { shared }, handle))
+    }
+
+    /// Queue a job. Fails at once with `QueueFull` when `max_queue` jobs are
+    /// waiting, and with `Unavailable` once the batcher is closed.
+    pub fn submit(&self, job: PlanJob, deadline: Option<Instant>) -> Result<oneshot::Receiver<Reply>, PlanError> {
+        let (tx, rx) = oneshot::channel();
+        let mut state = self.shared.lock();
+        if state.closed {
+            return Err(PlanError::Unavailable("server is shutting down".into()));
+        }
+        if state.queue.len() >= self.shared.config.max_queue {
+            return Err(PlanError::QueueFull { capacity: self.shared.config.max_queue });
+        }
+        state.queue.push_back(Pending { job, enqueued: Instant::now(), deadline, reply: tx });
+        metrics::gauge!("worldfly_queue_depth").set(state.queue.len() as f64);
+        drop(state);
+        self.shared.wake.notify_all();
+        Ok(rx)
+    }
+
+    /// Refuse new jobs; the model thread finishes the queued ones and exits.
+    pub fn close(&self) {
+        self.shared.lock().closed = true;
+        self.shared.wake.notify_all();
+    }
+
+    pub fn queue_depth(&self) -> usize {
+        self.shared.lock().queue.len()
+    }
+
+    pub fn config(&self) -> &BatchConfig {
+        &self.shared.config
+    }
+}
+
+/// Block until a batch is ready; `None` once closed and drained.
+fn next_batch(shared: &Shared) -> Option<Vec<Pending>> {
+    let config = &shared.config;
+    let mut state = shared.lock();
+    loop {
+        if let Some(first) = state.queue.front() {
+            let steps = first.job.denoising_steps;
+            let wait_until = first.enqueued + config.batch_wait;
+            loop {
+                let company = state.queue.iter().filter(|p| p.job.denoising_steps == steps).count();
+                let now = Instant::now();
+                if company >= config.max_batch_size || state.closed || now >= wait_until {
+                    break;
+                }
+                state = shared.wake.wait_timeout(state, wait_until - now).unwrap_or_else(|p| p.into_inner()).0;
+            }
+            let mut batch = Vec::with_capacity(config.max_batch_size);
+            let mut rest = VecDeque::with_capacity(state.queue.len());
+            for p in state.queue.drain(..) {
+                if batch.len() < config.max_batch_size && p.job.denoising_steps == steps {
+                    batch.push(p);
+                } else {
+                    rest.push_back(p);
+                }
+            }
+            state.queue = rest;
+            metrics::gauge!("worldfly_queue_depth").set(state.queue.len() as f64);
+            return Some(batch);
+        }
+        if state.closed {
+            return None;
+        }
+        state = shared.wake.wait(state).unwrap_or_else(|p| p.into_inner());
+    }
+}
+
+fn run_worker<B: Backend>(shared: Arc<Shared>, mut backend: B) {
+    while let Some(batch) = next_batch(&shared) {
+        let started = Instant::now();
+        let mut live = Vec::with_capacity(batch.len());
+        for p in batch {
+            if p.reply.is_closed() {
+                // The client cancelled or disconnected: don't spend compute on it.
+                metrics::counter!("worldfly_dropped_total", "reason" => "client_gone").increment(1);
+                continue;
+            }
+            if p.deadline.is_some_and(|d| started >= d) {
+                metrics::counter!("worldfly_dropped_total", "reason" => "deadline").increment(1);
+                let waited_ms = ms(started - p.enqueued);
+                let _ = p.reply.send(Reply {
+                    result: Err(PlanError::DeadlineExceeded { waited_ms }),
+                    queue_ms: waited_ms,
+                    batch_size: 0,
+                });
+                continue;
+            }
+            live.push(p);
+        }
+        if live.is_empty() {
+            continue;
+        }
+        let jobs: Vec<PlanJob> = live.iter().map(|p| p.job.clone()).collect();
+        let batch_size = jobs.len();
+        metrics::histogram!("worldfly_batch_size").record(batch_size as f64);
+        let outcome = std::panic::catch_unwind(AssertUnwindSafe(|| backend.run_batch(&jobs)));
+        let mut results = match outcome {
+            Ok(results) if results.len() == batch_size => results,
+            Ok(results) => {
+                let msg = format!("backend returned {} results for {batch_size} jobs", results.len());
+                vec![Err(PlanError::Internal(msg)); batch_size]
+            }
+            Err(_) => {
+                tracing::error!(batch_size, "model panicked; failing this batch only");
+                vec![Err(PlanError::Internal("model panicked on this batch".into())); batch_size]
+            }
+        };
+        for (p, result) in live.into_iter().zip(results.drain(..)) {
+            let queue_ms = ms(started - p.enqueued);
+            metrics::histogram!("worldfly_queue_duration_seconds").record(queue_ms / 1e3);
+            let _ = p.reply.send(Reply { result, queue_ms, batch_size });
+        }
+    }
+    tracing::info!("model thread: queue closed and drained, exiting");
+}
+
+fn ms(d: Duration) -> f64 {
+    d.as_secs_f64() * 1e3
+}
+
+#[cfg(test)]
+mod tests {
+    //! The batcher's own logic, with a trivial backend that records the batches
+    //! it is given. The real model backend is exercised by the integration tests.
+    use super::*;
+    use std::sync::mpsc;
+
+    struct Recording {
+        batches: mpsc::Sender<Vec<u32>>,
+        delay: Duration,
+    }
+
+    impl Backend for Recording {
+        fn run_batch(&mut self, jobs: &[PlanJob]) -> Vec<Result<PlanResult, PlanError>> {
+            std::thread::sleep(self.delay);
+            let _ = self.batches.send(jobs.iter().map(|j| j.step).collect());
+            jobs.iter()
+                .map(|j| if j.step == 666 { panic!("boom") } else { Ok(PlanResult { instruction_tokens: j.step, ..Default::default() }) })
+                .collect()
+        }
+    }
+
+    fn job(step: u32, steps: u32) -> PlanJob {
+        PlanJob {
+            instruction: "go".into(),
+            frames: vec![],
+            denoising_steps: steps,
+            seed: 0,
+            return_future_frames: false,
+            episode_id: "e".into(),
+            step,
+        }
+    }
+
+    fn start(max_batch: usize, max_queue: usize, wait_ms: u64, delay_ms: u64) -> (Batcher, mpsc::Receiver<Vec<u32>>) {
+        let (tx, rx) = mpsc::channel();
+        let (b, _h) = Batcher::start(
+            Recording { batches: tx, delay: Duration::from_millis(delay_ms) },
+            BatchConfig { max_batch_size: max_batch, max_queue, batch_wait: Duration::from_millis(wait_ms) },
+        )
+        .unwrap();
+        (b, rx)
+    }
+
+    #[tokio::test]
+    async fn concurrent_jobs_with_the_same_steps_are_batched() {
+        let (b, batches) = start(4, 16, 200, 0);
+        let rxs: Vec<_> = (0..4).map(|i| b.submit(job(i, 10), None).unwrap()).collect();
+        for (i, rx) in rxs.into_iter().enumerate() {
+            let reply = rx.await.unwrap();
+            assert_eq!(reply.batch_size, 4);
+            assert_eq!(reply.result.unwrap().instruction_tokens, i as u32);
+        }
+        assert_eq!(batches.recv().unwrap(), vec![0, 1, 2, 3]);
+    }
+
+    #[tokio::test]
+    async fn different_step_counts_are_never_mixed() {
+        let (b, batches) = start(8, 16, 50, 0);
+        let r1 = b.submit(job(1, 10), None).unwrap();
+        let r2 = b.submit(job(2, 20), None).unwrap();
+        let r3 = b.submit(job(3, 10), None).unwrap();
+        for r in [r1, r2, r3] {
+            r.await.unwrap().result.unwrap();
+        }
+        assert_eq!(batches.recv().unwrap(), vec![1, 3]);
+        assert_eq!(batches.recv().unwrap(), vec![2]);
+    }
+
+    #[tokio::test]
+    async fn a_full_queue_fails_fast() {
+        let (b, _batches) = start(1, 2, 0, 300);
+        let first = b.submit(job(0, 1), None).unwrap();
+        // Let the worker take the first job, then fill the queue.
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        let _a = b.submit(job(1, 1), None).unwrap();
+        let _c = b.submit(job(2, 1), None).unwrap();
+        assert_eq!(b.submit(job(3, 1), None).unwrap_err(), PlanError::QueueFull { capacity: 2 });
+        first.await.unwrap().result.unwrap();
+    }
+
+    #[tokio::test]
+    async fn expired_and_abandoned_jobs_are_dropped_before_compute() {
+        let (b, batches) = start(1, 8, 0, 100);
+        let busy = b.submit(job(0, 1), None).unwrap();
+        tokio::time::sleep(Duration::from_millis(20)).await;
+        let expired = b.submit(job(1, 1), Some(Instant::now() + Duration::from_millis(10))).unwrap();
+        drop(b.submit(job(2, 1), None).unwrap()); // the client went away
+        let kept = b.submit(job(3, 1), None).unwrap();
+        busy.await.unwrap().result.unwrap();
+        assert!(matches!(expired.await.unwrap().result, Err(PlanError::DeadlineExceeded { .. })));
+        kept.await.unwrap().result.unwrap();
+        assert_eq!(batches.recv().unwrap(), vec![0]);
+        assert_eq!(batches.recv().unwrap(), vec![3], "jobs 1 and 2 never reached the model");
+    }
+
+    #[tokio::test]
+    async fn a_panicking_batch_fails_alone_and_the_thread_survives() {
+        let (b, _batches) = start(1, 8, 0, 0);
+        let bad = b.submit(job(666, 1), None).unwrap();
+        assert!(matches!(bad.await.unwrap().result, Err(PlanError::Internal(_))));
+        let good = b.submit(job(7, 1), None).unwrap();
+        assert_eq!(good.await.unwrap().result.unwrap().instruction_tokens, 7);
+    }
+
+    #[tokio::test]
+    async fn close_drains_then_refuses() {
+        let (b, _batches) = start(2, 8, 0, 20);
+        let pending = b.submit(job(1, 1), None).unwrap();
+        b.close();
+        assert!(matches!(b.submit(job(2, 1), None), Err(PlanError::Unavailable(_))));
+        pending.await.unwrap().result.unwrap();
+    }
+}

@@ -1,0 +1,187 @@
+//! Turning a wire `PlanRequest` into a [`PlanJob`] the model thread can run,
+//! or an INVALID_ARGUMENT that names the field.
+
+use image::RgbImage;
+use sha2::{Digest, Sha256};
+use worldfly_proto::v1::PlanRequest;
+
+use crate::{error::PlanError, frames::decode_frame};
+
+/// What a request may ask for, from the model config and the server flags.
+#[derive(Debug, Clone)]
+pub struct Limits {
+    /// L_h: frames a request must carry.
+    pub history_length: usize,
+    /// Largest accepted width or height of a frame.
+    pub max_frame_side: u32,
+    /// Largest instruction in UTF-8 bytes (a byte cap before tokenising; the
+    /// token cap of the model truncates after).
+    pub max_instruction_bytes: usize,
+    pub default_denoising_steps: u32,
+    pub max_denoising_steps: u32,
+    /// The model's internal resolution; frames of other sizes are resized.
+    pub model_width: u32,
+    pub model_height: u32,
+}
+
+/// A validated request, frames decoded and resized to the model's resolution.
+#[derive(Debug, Clone)]
+pub struct PlanJob {
+    pub instruction: String,
+    /// Exactly `history_length` frames, oldest first, at the model's resolution.
+    pub frames: Vec<RgbImage>,
+    pub denoising_steps: u32,
+    pub seed: u64,
+    pub return_future_frames: bool,
+    pub episode_id: String,
+    pub step: u32,
+}
+
+/// The sampler seed used when a request gives none: a hash of the episode id
+/// and step, so replaying an episode reproduces its plans.
+pub fn default_seed(episode_id: &str, step: u32) -> u64 {
+    let mut h = Sha256::new();
+    h.update(episode_id.as_bytes());
+    h.update([0u8]);
+    h.update(step.to_le_bytes());
+    let digest = h.finalize();
+    let mut bytes = [0u8; 8];
+    bytes.copy_from_slice(&digest[..8]);
+    u64::from_le_bytes(bytes)
+}
+
+/// Resize to the model's resolution with a triangle (bilinear) filter. The
+/// trainer must preprocess its frames with this same function.
+pub fn resize_to_model(image: RgbImage, width: u32, height: u32) -> RgbImage {
+    if image.dimensions() == (width, height) {
+        image
+    } else {
+        image::imageops::resize(&image, width, height, image::imageops::FilterType::Triangle)
+    }
+}
+
+pub fn validate(request: PlanRequest, limits: &Limits) -> Result<PlanJob, PlanError> {
+    let instruction = request.instruction.trim();
+    if instruction.is_empty() {
+        return Err(PlanError::invalid("instruction", "must not be empty"));
+    }
+    if request.instruction.len() > limits.max_instruction_bytes {
+        return Err(PlanError::invalid(
+            "instruction",
+            format!("{} bytes exceeds the limit of {} bytes", request.instruction.len(), limits.max_instruction_bytes),
+        ));
+    }
+    if request.frames.len() != limits.history_length {
+        return Err(PlanError::invalid(
+            "frames",
+            format!(
+                "expected exactly {} frames (oldest first; repeat the first frame at the start of an episode), got {}",
+                limits.history_length,
+                request.frames.len()
+            ),
+        ));
+    }
+    let options = request.options.unwrap_or_default();
+    let denoising_steps = options.denoising_steps.unwrap_or(limits.default_denoising_steps);
+    if denoising_steps == 0 || denoising_steps > limits.max_denoising_steps {
+        return Err(PlanError::invalid(
+            "options.denoising_steps",
+            format!("must be in 1..={}, got {denoising_steps}", limits.max_denoising_steps),
+        ));
+    }
+    let mut frames = Vec::with_capacity(request.frames.len());
+    let first_size = (request.frames[0].width, request.frames[0].height);
+    for (i, frame) in request.frames.iter().enumerate() {
+        let field = format!("frames[{i}]");
+        if (frame.width, frame.height) != first_size {
+            return Err(PlanError::invalid(
+                format!("{field}.width/height"),
+                format!(
+                    "all frames must have the same size: frames[0] is {}x{}, {field} is {}x{}",
+                    first_size.0, first_size.1, frame.width, frame.height
+                ),
+            ));
+        }
+        let image = decode_frame(frame, &field, limits.max_frame_side)?;
+        frames.push(resize_to_model(image, limits.model_width, limits.model_height));
+    }
+    let seed = options.seed.unwrap_or_else(|| default_seed(&request.episode_id, request.step));
+    Ok(PlanJob {
+        instruction: instruction.to_string(),
+        frames,
+        denoising_steps,
+        seed,
+        return_future_frames: options.return_future_frames,
+        episode_id: request.episode_id,
+        step: request.step,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use worldfly_proto::v1::{Frame, FrameEncoding, PlanOptions};
+
+    fn limits() -> Limits {
+        Limits {
+            history_length: 3,
+            max_frame_side: 1024,
+            max_instruction_bytes: 100,
+            default_denoising_steps: 10,
+            max_denoising_steps: 100,
+            model_width: 8,
+            model_height: 8,
+        }
+    }
+
+    fn frame(w: u32, h: u32) -> Frame {
+        Frame { width: w, height: h, encoding: FrameEncoding::Rgb8 as i32, data: vec![100; (w * h * 3) as usize] }
+    }
+
+    fn request() -> PlanRequest {
+        PlanRequest {
+            instruction: "fly to the red tower".into(),
+            frames: vec![frame(16, 16), frame(16, 16), frame(16, 16)],
+            options: None,
+            episode_id: "ep".into(),
+            step: 2,
+        }
+    }
+
+    fn field(r: PlanRequest) -> String {
+        match validate(r, &limits()) {
+            Err(PlanError::InvalidArgument { field, .. }) => field,
+            other => panic!("expected InvalidArgument, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn a_valid_request_is_resized_and_gets_defaults() {
+        let job = validate(request(), &limits()).unwrap();
+        assert_eq!(job.frames.len(), 3);
+        assert_eq!(job.frames[0].dimensions(), (8, 8));
+        assert_eq!(job.denoising_steps, 10);
+        assert_eq!(job.seed, default_seed("ep", 2));
+        assert_ne!(default_seed("ep", 2), default_seed("ep", 3));
+    }
+
+    #[test]
+    fn each_bad_input_names_its_field() {
+        assert_eq!(field(PlanRequest { instruction: "  ".into(), ..request() }), "instruction");
+        assert_eq!(field(PlanRequest { instruction: "x".repeat(101), ..request() }), "instruction");
+        assert_eq!(field(PlanRequest { frames: vec![frame(16, 16)], ..request() }), "frames");
+        let mut r = request();
+        r.frames[2] = frame(16, 8);
+        assert_eq!(field(r), "frames[2].width/height");
+        for steps in [0, 101] {
+            let r = PlanRequest {
+                options: Some(PlanOptions { denoising_steps: Some(steps), ..Default::default() }),
+                ..request()
+            };
+            assert_eq!(field(r), "options.denoising_steps");
+        }
+        let mut r = request();
+        r.frames[1].data.pop();
+        assert_eq!(field(r), "frames[1].data");
+    }
+}
