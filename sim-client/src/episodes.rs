@@ -73,6 +73,10 @@ pub struct Episode {
     pub map: String,
     /// Global id of the start intersection (see [`crate::splits::Intersection`]).
     pub intersection: usize,
+    /// Index of the sampling candidate this episode came from (its RNG stream),
+    /// so it can be regenerated exactly.
+    #[serde(default)]
+    pub candidate: u64,
     pub start: Pose,
     pub goal: [f64; 3],
     pub instruction: String,
@@ -249,6 +253,7 @@ pub fn sample_candidate(
         split,
         map: ctx.map.name.clone(),
         intersection: intersection_id,
+        candidate: index,
         start,
         goal,
         instruction,

@@ -200,6 +200,20 @@ fn load_benchmark() -> Result<Benchmark> {
     Ok(b)
 }
 
+/// Where generated splits are cached: `WORLDFLY_CACHE_DIR`, else
+/// `$XDG_CACHE_HOME/worldfly-rs/splits`, else `$HOME/.cache/worldfly-rs/splits`;
+/// `WORLDFLY_CACHE_DIR=off` disables the cache.
+fn cache_dir() -> Option<PathBuf> {
+    match std::env::var_os("WORLDFLY_CACHE_DIR") {
+        Some(v) if v == "off" => None,
+        Some(v) => Some(PathBuf::from(v)),
+        None => std::env::var_os("XDG_CACHE_HOME")
+            .map(PathBuf::from)
+            .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache")))
+            .map(|c| c.join("worldfly-rs").join("splits")),
+    }
+}
+
 fn split_episodes(bench: &Benchmark, split: Split, seed: u64, limit: Option<usize>) -> Result<Vec<Episode>> {
     let t = Instant::now();
     let count = Benchmark::default_count(split);
@@ -209,9 +223,12 @@ fn split_episodes(bench: &Benchmark, split: Split, seed: u64, limit: Option<usiz
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
     bar.set_message(split.name());
-    let mut eps = bench
-        .generate_with_progress(split, seed, count, &|done, _| bar.set_position(done as u64))
-        .with_context(|| format!("generating split {split}"))?;
+    let on_progress = |done: usize, _: usize| bar.set_position(done as u64);
+    let mut eps = match cache_dir() {
+        Some(dir) => bench.generate_cached(split, seed, count, &dir, &on_progress),
+        None => bench.generate_with_progress(split, seed, count, &on_progress),
+    }
+    .with_context(|| format!("generating split {split}"))?;
     bar.finish_and_clear();
     if let Some(n) = limit {
         eps.truncate(n);

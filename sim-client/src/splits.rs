@@ -230,6 +230,86 @@ impl Benchmark {
     }
 }
 
+/// Bump when the meaning of cached episodes changes in a way the spot check
+/// below cannot see.
+const CACHE_VERSION: u32 = 1;
+
+fn fnv1a(bytes: &[u8]) -> u64 {
+    bytes.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ u64::from(*b)).wrapping_mul(0x0100_0000_01b3))
+}
+
+impl Benchmark {
+    /// As [`Benchmark::generate_with_progress`], but keeps the result in
+    /// `cache_dir` (the full `train` split takes minutes to plan). The file name
+    /// carries a fingerprint of the maps, the sampling and expert settings, the
+    /// split, seed and count; on load, the first and last episodes are
+    /// regenerated from their candidate streams and compared, so a cache written
+    /// by different generator code is detected and replaced rather than used.
+    /// Cache I/O problems never fail generation (they are logged).
+    pub fn generate_cached(
+        &self,
+        split: Split,
+        seed: u64,
+        count: usize,
+        cache_dir: &std::path::Path,
+        progress: &(dyn Fn(usize, usize) + Sync),
+    ) -> Result<Vec<Episode>, SplitError> {
+        let maps: Vec<(String, u64, usize, usize)> =
+            self.contexts.iter().map(|c| (c.map.name.clone(), c.map.seed, c.map.buildings.len(), c.map.streets.len())).collect();
+        let key = serde_json::json!({
+            "version": CACHE_VERSION,
+            "crate": env!("CARGO_PKG_VERSION"),
+            "maps": maps,
+            "sampling": self.sampling,
+            "expert": self.expert,
+            "easy_episodes": self.easy_episodes,
+            "train": self.train_intersections,
+            "hard": self.hard_intersections,
+        });
+        let fingerprint = fnv1a(key.to_string().as_bytes());
+        let path = cache_dir.join(format!("{}-seed{}-n{}-{:016x}.json", split.name(), seed, count, fingerprint));
+        if let Ok(text) = std::fs::read_to_string(&path) {
+            match serde_json::from_str::<Vec<Episode>>(&text) {
+                Ok(eps) if eps.len() == count && self.spot_check(&eps, seed) => {
+                    progress(count, count);
+                    return Ok(eps);
+                }
+                _ => tracing::warn!(path = %path.display(), "split cache is stale or unreadable; regenerating"),
+            }
+        }
+        let eps = self.generate_with_progress(split, seed, count, progress)?;
+        let write = || -> std::io::Result<()> {
+            std::fs::create_dir_all(cache_dir)?;
+            let tmp = path.with_extension("json.tmp");
+            std::fs::write(&tmp, serde_json::to_string(&eps).map_err(std::io::Error::other)?)?;
+            std::fs::rename(&tmp, &path)
+        };
+        if let Err(e) = write() {
+            tracing::warn!(path = %path.display(), error = %e, "could not write the split cache");
+        }
+        Ok(eps)
+    }
+
+    /// Regenerate the first and last episodes from their candidate streams.
+    fn spot_check(&self, eps: &[Episode], seed: u64) -> bool {
+        let check = |e: &Episode| -> bool {
+            let Some(inter) = self.intersections.get(e.intersection) else { return false };
+            let Some(ctx) = self.contexts.get(inter.map_index) else { return false };
+            match sample_candidate(ctx, e.split, seed, e.candidate, inter.id, inter.node, &self.sampling, &self.expert) {
+                Some((mut fresh, _)) => {
+                    fresh.id = e.id.clone();
+                    fresh == *e
+                }
+                None => false,
+            }
+        };
+        match (eps.first(), eps.last()) {
+            (Some(a), Some(b)) => check(a) && check(b),
+            _ => true,
+        }
+    }
+}
+
 fn too_close(a: &Episode, b: &Episode) -> bool {
     let d = |p: [f64; 3], q: [f64; 3]| ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)).sqrt();
     a.map == b.map && d(a.start.position, b.start.position) < DISJOINT_RADIUS && d(a.goal, b.goal) < DISJOINT_RADIUS
@@ -306,6 +386,15 @@ mod tests {
         // Deterministic, and a different seed draws different episodes.
         assert_eq!(b.generate(Split::Hard, 1, 4).unwrap(), hard);
         assert_ne!(b.generate(Split::Hard, 2, 4).unwrap(), hard);
+        // The cache returns the same episodes, and detects a stale file.
+        let dir = tempfile::tempdir().unwrap();
+        let cached = b.generate_cached(Split::Hard, 1, 4, dir.path(), &|_, _| {}).unwrap();
+        assert_eq!(cached, hard);
+        let file = std::fs::read_dir(dir.path()).unwrap().next().unwrap().unwrap().path();
+        let mut tampered = hard.clone();
+        tampered[0].instruction = "stale".into();
+        std::fs::write(&file, serde_json::to_string(&tampered).unwrap()).unwrap();
+        assert_eq!(b.generate_cached(Split::Hard, 1, 4, dir.path(), &|_, _| {}).unwrap(), hard);
         // Every demonstration replays to success with SPL 1.
         for e in easy.iter().chain(&hard) {
             let ctx = b.context(&e.map).unwrap();
