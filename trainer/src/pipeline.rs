@@ -310,7 +310,7 @@ pub fn run(rc: &RunConfig, device: &Device) -> Result<RunSummary> {
     let prepare = |ds: Dataset, name: &str| -> Result<Prepared> {
         let dir = rc.work_dir.join("latents").join(name);
         let bar = progress_bar(rc.progress, ds.total_frames as u64, &format!("[c] encoding {name} frames"));
-        let (latents, rebuilt) = cache::load_or_build(&dir, &ds, &vae, &vae_sha, device, 32, |done, _| bar.set_position(done as u64))?;
+        let (latents, rebuilt) = cache::load_or_build(&dir, &ds, &vae, &vae_sha, device, 16, |done, _| bar.set_position(done as u64))?;
         bar.finish_and_clear();
         if rebuilt {
             eprintln!("[c] cached {} latents of {name} in {}", latents.len(), dir.display());
@@ -430,9 +430,10 @@ fn fit_vae(rc: &RunConfig, vae_cfg: &worldfly_model::codec::ConvVaeConfig, ds: &
         use rand::seq::SliceRandom;
         order.shuffle(&mut rng_for(rc.seed, Stream::Vae, 0));
     }
-    let eval_n = (pool_size / 10).clamp(1, 256).min(n);
-    let (eval_idx, train_idx) = order[..pool_size].split_at(eval_n.min(pool_size.saturating_sub(1)).max(if pool_size > 1 { 1 } else { 0 }));
-    let train_idx = if train_idx.is_empty() { eval_idx } else { train_idx };
+    // A tenth of the pool (at most 256 frames) is held out for the PSNR report.
+    let eval_n = if pool_size >= 2 { (pool_size / 10).clamp(1, 256) } else { 0 };
+    let (eval_idx, train_idx) = order[..pool_size].split_at(eval_n);
+    let eval_idx = if eval_idx.is_empty() { train_idx } else { eval_idx };
     let frame_bytes = h * w * 3;
     let load = |idx: &[usize]| -> Result<Vec<u8>> {
         let mut b = Vec::with_capacity(idx.len() * frame_bytes);
@@ -468,16 +469,25 @@ fn fit_vae(rc: &RunConfig, vae_cfg: &worldfly_model::codec::ConvVaeConfig, ds: &
         bar.set_message(format!("loss {last:.5}"));
     }
     bar.finish_and_clear();
-    // Latent statistics over the training pool, in batches.
-    let batches: Vec<Tensor> = train_bytes
-        .chunks(64 * frame_bytes)
+    // Latent statistics over (up to 2048 frames of) the training pool, and
+    // the reconstruction report; in batches of 16 frames to bound memory.
+    let stats_bytes = &train_bytes[..train_bytes.len().min(2048 * frame_bytes)];
+    let batches: Vec<Tensor> = stats_bytes
+        .chunks(16 * frame_bytes)
         .map(|c| frames_to_tensor(c, c.len() / frame_bytes, h, w, device))
         .collect::<Result<_>>()?;
     let stats = vae.fit_latent_stats(batches.iter())?;
+    drop(batches);
     vae.set_latent_stats(&stats, &varmap)?;
-    let eval = frames_to_tensor(&eval_bytes, eval_idx.len(), h, w, device)?;
-    let recon = vae.decode(&vae.encode(&eval)?)?;
-    let (p, s) = (psnr(&recon, &eval)?, ssim(&recon, &eval)?);
+    let (mut psnr_sum, mut ssim_sum) = (0f64, 0f64);
+    for c in eval_bytes.chunks(16 * frame_bytes) {
+        let k = c.len() / frame_bytes;
+        let eval = frames_to_tensor(c, k, h, w, device)?;
+        let recon = vae.decode(&vae.encode(&eval)?)?;
+        psnr_sum += f64::from(psnr(&recon, &eval)?) * k as f64;
+        ssim_sum += f64::from(ssim(&recon, &eval)?) * k as f64;
+    }
+    let (p, s) = (psnr_sum / eval_idx.len() as f64, ssim_sum / eval_idx.len() as f64);
     eprintln!("[b] VAE reconstruction on {} held-out frames: PSNR {p:.2} dB, SSIM {s:.3}", eval_idx.len());
     let report = serde_json::json!({
         "steps": rc.vae_steps, "batch_size": rc.vae_batch_size, "lr": rc.vae_lr,

@@ -3,6 +3,7 @@
 mod common;
 
 use candle_core::Device;
+use worldfly_model::plan::{FrameInput, Instruction, PlanInput, Rgb8Image, WorldFly};
 use worldfly_model::transformer::Variant;
 use worldfly_trainer::pipeline;
 use worldfly_trainer::report::read_log;
@@ -39,6 +40,21 @@ fn short_run_lowers_the_loss_and_writes_a_complete_model_dir() {
     // The loss curve is a real PNG.
     let img = image::open(out.join("loss_curve.png")).expect("png");
     assert_eq!((img.width(), img.height()), (960, 600));
+    // The server's loader reads the directory and plans with it.
+    let model = WorldFly::load(&out, &Device::Cpu).expect("WorldFly::load of the trained directory");
+    let (h, w) = (model.config().image_height, model.config().image_width);
+    let frame = FrameInput::Rgb8(Rgb8Image { width: w, height: h, data: vec![128; 3 * w * h] });
+    let plans = model
+        .plan(&[PlanInput {
+            instruction: Instruction::Text("fly forward along the street".into()),
+            frames: vec![frame.clone(), frame.clone(), frame],
+            denoising_steps: Some(4),
+            seed: 1,
+            return_future_frames: true,
+        }])
+        .expect("plan");
+    assert_eq!(plans[0].actions.len(), 4);
+    assert_eq!(plans[0].future_frames.as_ref().map(|f| f.len()), Some(4));
     // Rerunning the same command is a no-op: the model directory is complete.
     let again = pipeline::run(&rc, &Device::Cpu).expect("rerun");
     assert_eq!(again.model_dir.as_deref(), Some(out.as_path()));
