@@ -116,3 +116,43 @@ pub fn export(
     std::fs::write(&index, text).map_err(io(&index))?;
     Ok(index)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::citygen::{generate, CityParams};
+
+    #[test]
+    fn export_is_openfly_shaped_and_deterministic() {
+        let p = CityParams { size: [300.0, 300.0], landmarks: 2, ..CityParams::default() };
+        let maps = vec![generate("d-a", 21, &p), generate("d-hard", 22, &p)];
+        let mut b = Benchmark::from_maps(maps, "d-hard", 2, 2).unwrap();
+        b.sampling.max_route = 120.0;
+        let eps = b.generate(Split::Hard, 0, 2).unwrap();
+        let cam = CameraParams { width: 32, height: 24, hfov_deg: 90.0 };
+        let (d1, d2) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+        let index = export(&b, Split::Hard, &eps, d1.path(), &cam, &|| {}).unwrap();
+        export(&b, Split::Hard, &eps, d2.path(), &cam, &|| {}).unwrap();
+        let text = std::fs::read_to_string(&index).unwrap();
+        assert_eq!(text, std::fs::read_to_string(d2.path().join("hard.json")).unwrap());
+        let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+        let first = &v[0];
+        for field in ["image_path", "gpt_instruction", "action", "index_list", "pos", "yaw", "map", "intersection", "split", "goal", "expert_length"] {
+            assert!(!first[field].is_null(), "missing {field}");
+        }
+        for e in &eps {
+            let n = e.expert_actions.len();
+            let folder = d1.path().join("images").join(&e.id);
+            assert_eq!(std::fs::read_dir(&folder).unwrap().count(), n, "one frame per action");
+            for k in [0, n - 1] {
+                let name = format!("{k:03}.png");
+                let a = std::fs::read(folder.join(&name)).unwrap();
+                assert_eq!(a, std::fs::read(d2.path().join("images").join(&e.id).join(&name)).unwrap());
+                let img = image::load_from_memory(&a).unwrap();
+                assert_eq!((img.width(), img.height()), (32, 24));
+            }
+        }
+        assert_eq!(first["action"].as_array().unwrap().last().unwrap(), 0, "ends with Stop");
+        assert_eq!(first["index_list"][1], "1");
+    }
+}
