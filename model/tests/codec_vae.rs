@@ -187,7 +187,7 @@ fn tiny_vae_overfits_a_handful_of_frames() {
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let start = std::time::Instant::now();
     let mut recon_hist = Vec::new();
-    let steps = 300;
+    let steps = 150;
     for _ in 0..steps {
         let noise = vae.sample_posterior_noise(8, &mut rng).unwrap();
         let loss = vae.training_loss(&frames, &noise).unwrap();

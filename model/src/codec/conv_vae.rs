@@ -18,7 +18,7 @@
 //! differentiable ops (see `Conv`), because candle's conv backward
 //! (`conv_transpose2d` on CPU) is far slower than its forward. Upsampling is
 //! nearest x2 by broadcast + reshape. Every op on the training path has a
-//! backward in candle 0.11: `pad_with_zeros`, `narrow`, `stack`, `matmul`,
+//! backward in candle 0.11: `pad_with_zeros`, `index_select`, `matmul`,
 //! `broadcast_as`, `candle_nn::GroupNorm` (composed from elementary ops, not
 //! a fused kernel), `silu`, `exp`. The gradient test in `tests/codec_vae.rs`
 //! guards this.
@@ -281,10 +281,10 @@ fn conv(in_c: usize, out_c: usize, kernel: usize, stride: usize, vb: VarBuilder)
 ///
 /// * inference: candle's `conv2d` kernel (tiled im2col + gemm), the fastest
 ///   forward on CPU;
-/// * training: im2col written with differentiable tensor ops (`pad`,
-///   `narrow`, `stack`, one batched matmul). candle's `conv2d` backward goes
+/// * training: im2col written with differentiable tensor ops (`pad`, one
+///   `index_select` gather, one batched matmul). candle's `conv2d` backward goes
 ///   through `conv_transpose2d`, whose CPU kernel made a training step about
-///   10x its forward; here the backward is narrow/cat copies plus gemms.
+///   10x its forward; here the backward is one index_add plus gemms.
 #[derive(Debug, Clone)]
 struct Conv {
     inner: Conv2d,
@@ -310,27 +310,27 @@ impl Conv {
             x.reshape((b, c, h * w))?
         } else {
             let p = k / 2;
-            let xp = x.pad_with_zeros(2, p, p)?.pad_with_zeros(3, p, p)?;
-            let mut taps = Vec::with_capacity(k * k);
+            let (hp, wp) = (h + 2 * p, w + 2 * p);
+            let xp = x
+                .pad_with_zeros(2, p, p)?
+                .pad_with_zeros(3, p, p)?
+                .reshape((b, c, hp * wp))?;
+            // One gather builds every tap: index [tap, oy, ox] -> padded
+            // pixel; its backward is a single index_add (scatter).
+            let mut idx = Vec::with_capacity(k * k * oh * ow);
             for dy in 0..k {
                 for dx in 0..k {
-                    let t = xp.narrow(2, dy, h)?.narrow(3, dx, w)?;
-                    let t = if s == 1 {
-                        t
-                    } else {
-                        // Keep every s-th row and column.
-                        t.contiguous()?
-                            .reshape((b, c, oh, s, ow, s))?
-                            .narrow(3, 0, 1)?
-                            .narrow(5, 0, 1)?
-                            .reshape((b, c, oh, ow))?
-                    };
-                    taps.push(t);
+                    for oy in 0..oh {
+                        for ox in 0..ow {
+                            idx.push(((oy * s + dy) * wp + ox * s + dx) as u32);
+                        }
+                    }
                 }
             }
-            // [B, C, k*k, oh, ow] -> [B, C*k*k, oh*ow]; matches the weight
+            let idx = Tensor::from_vec(idx, k * k * oh * ow, x.device())?;
+            // [B, C, k*k*oh*ow] -> [B, C*k*k, oh*ow]; matches the weight
             // layout [O, C, k, k] flattened to [O, C*k*k].
-            Tensor::stack(&taps, 2)?.reshape((b, c * k * k, oh * ow))?
+            xp.index_select(&idx, 2)?.reshape((b, c * k * k, oh * ow))?
         };
         let wm = weight.reshape((o, c * k * k))?;
         let y = wm.broadcast_matmul(&cols)?.reshape((b, o, oh, ow))?;
