@@ -13,8 +13,13 @@ use std::collections::HashMap;
 use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 
-use candle_core::{DType, Device, Tensor};
-use candle_nn::{VarBuilder, VarMap};
+use candle_core::{DType, Device, Shape, Tensor, Var};
+use candle_nn::init::NormalOrUniform;
+use candle_nn::var_builder::SimpleBackend;
+use candle_nn::{Init, VarBuilder, VarMap};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
 use sha2::{Digest, Sha256};
 
 use crate::error::ModelError;
@@ -150,6 +155,78 @@ fn collect_files(root: &Path, dir: &Path, out: &mut Vec<String>) -> Result<(), M
         }
     }
     Ok(())
+}
+
+/// A `VarMap` whose new variables are drawn from a seeded ChaCha8 stream
+/// (candle's CPU RNG cannot be seeded), so a model built through
+/// [`seeded_var_builder`] has the same weights on every run. Each variable's
+/// stream is seeded by `seed` and the FNV-1a hash of its name, so adding a
+/// layer does not change the others. Honours every `candle_nn::Init` the
+/// layers ask for (constant, uniform, normal, Kaiming).
+struct SeededVarMap {
+    varmap: VarMap,
+    seed: u64,
+}
+
+fn fnv1a(name: &str) -> u64 {
+    name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3))
+}
+
+fn seeded_init(init: &Init, shape: &Shape, rng: &mut ChaCha8Rng, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+    let n = shape.elem_count();
+    let uniform = |rng: &mut ChaCha8Rng, lo: f64, up: f64| -> Vec<f32> {
+        (0..n).map(|_| (lo + (up - lo) * rng.random::<f64>()) as f32).collect()
+    };
+    let normal = |rng: &mut ChaCha8Rng, mean: f64, std: f64| -> Vec<f32> {
+        (0..n).map(|_| (mean + std * rng.sample::<f64, _>(StandardNormal)) as f32).collect()
+    };
+    let data = match init {
+        Init::Const(c) => vec![*c as f32; n],
+        Init::Uniform { lo, up } => uniform(rng, *lo, *up),
+        Init::Randn { mean, stdev } => normal(rng, *mean, *stdev),
+        Init::Kaiming { dist, fan, non_linearity } => {
+            let std = non_linearity.gain() / (fan.for_shape(shape) as f64).sqrt();
+            match dist {
+                NormalOrUniform::Uniform => {
+                    let bound = 3f64.sqrt() * std;
+                    uniform(rng, -bound, bound)
+                }
+                NormalOrUniform::Normal => normal(rng, 0.0, std),
+            }
+        }
+    };
+    Tensor::from_vec(data, shape.clone(), &Device::Cpu)?.to_dtype(dtype)?.to_device(dev)
+}
+
+impl SimpleBackend for SeededVarMap {
+    fn get(&self, s: Shape, name: &str, h: Init, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+        let mut data = self.varmap.data().lock().map_err(|_| candle_core::Error::Msg("VarMap lock poisoned".into()))?;
+        if let Some(var) = data.get(name) {
+            if var.shape() != &s {
+                candle_core::bail!("shape mismatch on {name}: {s:?} <> {:?}", var.shape());
+            }
+            return Ok(var.as_tensor().clone());
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(self.seed ^ fnv1a(name));
+        let var = Var::from_tensor(&seeded_init(&h, &s, &mut rng, dtype, dev)?)?;
+        let t = var.as_tensor().clone();
+        data.insert(name.to_string(), var);
+        Ok(t)
+    }
+
+    fn get_unchecked(&self, name: &str, _dtype: DType, _dev: &Device) -> candle_core::Result<Tensor> {
+        candle_core::bail!("{name}: a fresh VarMap has no tensor to read without a shape")
+    }
+
+    fn contains_tensor(&self, name: &str) -> bool {
+        self.varmap.data().lock().map(|d| d.contains_key(name)).unwrap_or(false)
+    }
+}
+
+/// A `VarBuilder` that creates its variables in `varmap` with seeded,
+/// reproducible initial values (the trainer's and the tests' deterministic init).
+pub fn seeded_var_builder(varmap: &VarMap, seed: u64, device: &Device) -> VarBuilder<'static> {
+    VarBuilder::from_backend(Box::new(SeededVarMap { varmap: varmap.clone(), seed }), DType::F32, device.clone())
 }
 
 #[cfg(test)]

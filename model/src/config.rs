@@ -137,7 +137,7 @@ pub struct WorldFlyConfig {
     pub denoising_steps: usize,
     /// lambda in L = L_W + lambda L_A (paper: 1).
     pub lambda_action: f64,
-    /// Affine normalisation of centred action vectors (see `flow`).
+    /// Normalisation of centred action vectors (see `flow::ActionNormalizer`).
     #[serde(default)]
     pub action_normalizer: ActionNormalizer,
     /// Text encoder (T5, HF field names).
@@ -357,11 +357,7 @@ impl WorldFlyConfig {
                 ),
             ));
         }
-        for (d, s) in self.action_normalizer.scale.iter().enumerate() {
-            if !(s.is_finite() && *s > 0.0) {
-                return Err(ModelError::config("action_normalizer", format!("scale[{d}] = {s} must be positive")));
-            }
-        }
+        self.action_normalizer.validate().map_err(|e| ModelError::config("action_normalizer", e))?;
         self.dual_branch().validate()
     }
 

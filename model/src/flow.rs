@@ -16,9 +16,10 @@
 //! **Actions.** Training targets are [`Primitive::centred_vector`] (code + 0.5:
 //! the middle of the floor cell, so the paper's floor decoding tolerates +-0.5
 //! per component), then a per-dimension affine map to [-1, 1] over the
-//! table's range ([`ActionNormalizer`]), so every component has the same scale
-//! as the unit-variance noise. Sampled actions are mapped back before
-//! `decode_action` (floor + table match, else an invalid Stop).
+//! table's range ([`ActionNormalizer`]: `cells` by default, `affine` on
+//! request), so every component has the same scale as the unit-variance
+//! noise. Sampled actions are mapped back before `decode_action` (floor +
+//! table match, else an invalid Stop).
 
 use candle_core::{DType, Device, Result, Tensor};
 use rand::Rng;
@@ -29,49 +30,148 @@ use worldfly_proto::action::{decode_action, DecodedAction, Primitive, ACTION_DIM
 
 use crate::transformer::{DualBranchTransformer, Exec, HistoryContext, TextContext};
 
-/// Per-dimension affine map between centred action vectors and the
-/// normalised space the action branch works in: `n = (v - offset) / scale`.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct ActionNormalizer {
-    pub offset: [f32; ACTION_DIM],
-    pub scale: [f32; ACTION_DIM],
+/// Per-dimension map between centred action vectors (what floor decoding
+/// reads) and the normalised space the action branch works in (what the
+/// noise is compared with). Stored in `config.json` as `action_normalizer`.
+///
+/// Both kinds send every table target ([`Primitive::centred_vector`]) into
+/// [-1, 1] per dimension; they differ in how much error the floor decoding
+/// tolerates after un-normalising:
+///
+/// * `affine`: `n = (v - offset) / scale` over the table's range. Simple, but
+///   the tolerance is 0.5 / scale: +-0.067 in the turn components (codes 0 and
+///   15 map to -1 and +1, and a floor cell is 1/15 of that span).
+/// * `cells` (the default): the distinct centred values of a component
+///   (e.g. 0.5, 3.5, 6.5, 9.5 for component 1) sit at evenly spaced levels
+///   `t_i` in [-1, 1]; un-normalising maps each level's half-spacing
+///   neighbourhood linearly onto that value's floor cell `[c_i - 0.5, c_i + 0.5)`.
+///   Every component then tolerates half the level spacing (+-1 for two
+///   levels, +-1/3 for four), values between two levels snap to one of them
+///   instead of landing on a code no primitive uses, and the decoding is still
+///   the paper's floor + table match on the un-normalised vector. Measured on
+///   the overfit test: with `affine`, 3 of 16 sampled actions decoded right
+///   at a normalised MSE of ~0.007; the `cells` map decodes them.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "kebab-case")]
+pub enum ActionNormalizer {
+    /// `n = (v - offset) / scale` per component.
+    Affine { offset: [f32; ACTION_DIM], scale: [f32; ACTION_DIM] },
+    /// Per component, the sorted distinct centred values of the table.
+    Cells { levels: Vec<Vec<f32>> },
 }
 
 impl Default for ActionNormalizer {
     fn default() -> Self {
-        Self::from_table()
+        Self::cells_from_table()
     }
 }
 
 impl ActionNormalizer {
+    /// The default normaliser ([`ActionNormalizer::cells_from_table`]).
+    pub fn from_table() -> Self {
+        Self::cells_from_table()
+    }
+
+    fn table_levels() -> Vec<Vec<f32>> {
+        (0..ACTION_DIM)
+            .map(|d| {
+                let mut v: Vec<f32> = Primitive::ALL.iter().map(|p| p.centred_vector()[d]).collect();
+                v.sort_by(|a, b| a.total_cmp(b));
+                v.dedup();
+                v
+            })
+            .collect()
+    }
+
     /// Maps the range of the table's centred vectors onto [-1, 1] per dimension
     /// (e.g. component 1 spans 0.5 ..= 9.5: offset 5, scale 4.5).
-    pub fn from_table() -> Self {
-        let mut lo = [f32::INFINITY; ACTION_DIM];
-        let mut hi = [f32::NEG_INFINITY; ACTION_DIM];
-        for p in Primitive::ALL {
-            for (d, v) in p.centred_vector().iter().enumerate() {
-                lo[d] = lo[d].min(*v);
-                hi[d] = hi[d].max(*v);
-            }
-        }
+    pub fn affine_from_table() -> Self {
+        let levels = Self::table_levels();
         let mut offset = [0.0; ACTION_DIM];
         let mut scale = [1.0; ACTION_DIM];
         for d in 0..ACTION_DIM {
-            offset[d] = 0.5 * (lo[d] + hi[d]);
-            scale[d] = (0.5 * (hi[d] - lo[d])).max(0.5);
+            let (lo, hi) = (levels[d][0], levels[d][levels[d].len() - 1]);
+            offset[d] = 0.5 * (lo + hi);
+            scale[d] = (0.5 * (hi - lo)).max(0.5);
         }
-        Self { offset, scale }
+        ActionNormalizer::Affine { offset, scale }
+    }
+
+    /// Evenly spaced levels per component (see the type docs).
+    pub fn cells_from_table() -> Self {
+        ActionNormalizer::Cells { levels: Self::table_levels() }
+    }
+
+    /// Checks the parameters (positive scales; sorted, distinct levels at
+    /// least one apart so the floor cells do not overlap).
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        match self {
+            ActionNormalizer::Affine { scale, .. } => {
+                for (d, s) in scale.iter().enumerate() {
+                    if !(s.is_finite() && *s > 0.0) {
+                        return Err(format!("scale[{d}] = {s} must be positive"));
+                    }
+                }
+            }
+            ActionNormalizer::Cells { levels } => {
+                if levels.len() != ACTION_DIM {
+                    return Err(format!("{} level lists, expected {ACTION_DIM}", levels.len()));
+                }
+                for (d, l) in levels.iter().enumerate() {
+                    if l.is_empty() || l.iter().any(|x| !x.is_finite()) {
+                        return Err(format!("levels[{d}] must be non-empty and finite"));
+                    }
+                    if l.windows(2).any(|w| w[1] - w[0] < 1.0) {
+                        return Err(format!("levels[{d}] must be increasing with gaps of at least 1"));
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Level positions and spacing of component `d` (cells kind).
+    fn grid(levels: &[f32]) -> (f32, f32) {
+        // First level at -1, spacing so the last is at +1; a single level sits at 0.
+        if levels.len() < 2 {
+            (0.0, 2.0)
+        } else {
+            (-1.0, 2.0 / (levels.len() - 1) as f32)
+        }
     }
 
     /// Action-space vector -> normalised.
     pub fn normalise(&self, v: &[f32; ACTION_DIM]) -> [f32; ACTION_DIM] {
-        std::array::from_fn(|d| (v[d] - self.offset[d]) / self.scale[d])
+        match self {
+            ActionNormalizer::Affine { offset, scale } => std::array::from_fn(|d| (v[d] - offset[d]) / scale[d]),
+            ActionNormalizer::Cells { levels } => std::array::from_fn(|d| {
+                let l = &levels[d];
+                let (t0, g) = Self::grid(l);
+                // The level whose value is nearest.
+                let i = (0..l.len())
+                    .min_by(|&a, &b| (v[d] - l[a]).abs().total_cmp(&(v[d] - l[b]).abs()))
+                    .unwrap_or(0);
+                t0 + i as f32 * g + (v[d] - l[i]) * g
+            }),
+        }
     }
 
     /// Normalised -> action-space vector.
     pub fn denormalise(&self, n: &[f32; ACTION_DIM]) -> [f32; ACTION_DIM] {
-        std::array::from_fn(|d| n[d] * self.scale[d] + self.offset[d])
+        match self {
+            ActionNormalizer::Affine { offset, scale } => std::array::from_fn(|d| n[d] * scale[d] + offset[d]),
+            ActionNormalizer::Cells { levels } => std::array::from_fn(|d| {
+                let l = &levels[d];
+                let (t0, g) = Self::grid(l);
+                if !n[d].is_finite() {
+                    return n[d];
+                }
+                // Nearest level, then linear inside its neighbourhood: a
+                // half-spacing g/2 maps to the half cell 0.5.
+                let i = ((n[d] - t0) / g).round().clamp(0.0, (l.len() - 1) as f32) as usize;
+                l[i] + (n[d] - (t0 + i as f32 * g)) / g
+            }),
+        }
     }
 
     /// The normalised training target of a primitive.
@@ -269,4 +369,55 @@ pub fn invalid_rate(plans: &[Vec<PlannedAction>]) -> f64 {
     }
     let invalid = plans.iter().flatten().filter(|a| !a.decoded.valid).count();
     invalid as f64 / total as f64
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn normalisers_round_trip_every_target_and_decode_it() {
+        for norm in [ActionNormalizer::affine_from_table(), ActionNormalizer::cells_from_table()] {
+            norm.validate().unwrap();
+            for p in Primitive::ALL {
+                let n = norm.target(p);
+                assert!(n.iter().all(|x| (-1.0..=1.0).contains(x)), "{norm:?} {p}: {n:?}");
+                let back = norm.denormalise(&n);
+                for (a, b) in back.iter().zip(p.centred_vector()) {
+                    assert!((a - b).abs() < 1e-5);
+                }
+                assert_eq!(decode_action(&back), DecodedAction { primitive: p, valid: true });
+            }
+        }
+    }
+
+    #[test]
+    fn cells_tolerate_half_the_level_spacing() {
+        let norm = ActionNormalizer::cells_from_table();
+        for p in Primitive::ALL {
+            let n = norm.target(p);
+            // Component 2 (turn left) has two levels: +-0.99 still decodes right.
+            for delta in [-0.99f32, 0.99] {
+                let mut m = n;
+                m[2] = (m[2] + delta).clamp(-1.0, 1.0);
+                m[1] += delta / 3.1; // four levels: spacing 2/3
+                assert_eq!(decode_action(&norm.denormalise(&m)).primitive, p, "{p} {delta}");
+            }
+        }
+        // The affine map fails the same perturbation in a turn component.
+        let affine = ActionNormalizer::affine_from_table();
+        let mut m = affine.target(Primitive::Forward3m);
+        m[2] += 0.1;
+        assert!(!decode_action(&affine.denormalise(&m)).valid);
+    }
+
+    #[test]
+    fn normaliser_serialises_with_its_kind() {
+        let j = serde_json::to_value(ActionNormalizer::default()).unwrap();
+        assert_eq!(j["kind"], "cells");
+        let j = serde_json::to_value(ActionNormalizer::affine_from_table()).unwrap();
+        assert_eq!(j["kind"], "affine");
+        let back: ActionNormalizer = serde_json::from_value(j).unwrap();
+        assert_eq!(back, ActionNormalizer::affine_from_table());
+    }
 }

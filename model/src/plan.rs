@@ -202,11 +202,8 @@ impl WorldFly {
         Ok(Self { cfg, tokenizer, text_encoder, codec, transformer, device: device.clone(), varmap: None })
     }
 
-    /// A randomly initialised model (tests, benches), deterministic in `seed`:
-    /// candle's CPU RNG cannot be seeded, so every non-constant variable is
-    /// redrawn from a seeded ChaCha8 normal with the spread its own init gave
-    /// (constant inits such as zero biases and the VAE's identity latent
-    /// statistics are kept).
+    /// A randomly initialised model (tests, benches), deterministic in `seed`
+    /// (see [`checkpoint::seeded_var_builder`]).
     pub fn random_init(
         cfg: WorldFlyConfig,
         tokenizer: InstructionTokenizer,
@@ -214,26 +211,8 @@ impl WorldFly {
         seed: u64,
     ) -> Result<Self, ModelError> {
         let varmap = VarMap::new();
-        let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
+        let vb = checkpoint::seeded_var_builder(&varmap, seed, device);
         let mut model = Self::build(cfg, tokenizer, vb, device)?;
-        {
-            let data = varmap.data().lock().map_err(|_| ModelError::config("varmap", "lock poisoned"))?;
-            let mut names: Vec<&String> = data.keys().collect();
-            names.sort();
-            let mut rng = ChaCha8Rng::seed_from_u64(seed);
-            for name in names {
-                let var = &data[name];
-                let t = var.as_tensor();
-                let n = t.elem_count() as f64;
-                let mean = t.mean_all()?.to_scalar::<f32>()? as f64;
-                let var_ = t.sqr()?.mean_all()?.to_scalar::<f32>()? as f64 - mean * mean;
-                let std = if n > 1.0 { var_.max(0.0).sqrt() } else { 0.0 };
-                if std > 1e-12 {
-                    let fresh = (seeded_normal(&mut rng, t.dims(), device)? * std)?;
-                    var.set(&fresh)?;
-                }
-            }
-        }
         model.varmap = Some(varmap);
         Ok(model)
     }

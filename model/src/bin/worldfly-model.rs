@@ -1,0 +1,271 @@
+//! `worldfly-model`: parameter counts and CPU benchmarks of the model presets.
+//!
+//! ```text
+//! worldfly-model params --preset paper            # parameters per branch (analytic, nothing allocated)
+//! worldfly-model bench  --preset small            # step / plan timings and GFLOP/s vs matmul GFLOP/s
+//! worldfly-model config --preset small            # print the preset's config.json
+//! ```
+
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{Optimizer, VarBuilder, VarMap};
+use clap::{Parser, Subcommand};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use worldfly_model::flow::{flow_matching_loss, seeded_normal, ActionNormalizer, FlowNoise, FlowTargets};
+use worldfly_model::text::{InstructionTokenizer, T5TextEncoder};
+use worldfly_model::transformer::{DualBranchTransformer, Exec};
+use worldfly_model::{FrameInput, Instruction, PlanInput, Rgb8Image, Variant, WorldFly, WorldFlyConfig};
+use worldfly_proto::action::Primitive;
+
+#[derive(Parser)]
+#[command(about = "WorldFly model presets: parameter counts and CPU benchmarks")]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Print the parameter count of each part of a preset (computed analytically).
+    Params {
+        #[arg(long, default_value = "paper")]
+        preset: String,
+        #[arg(long, default_value = "worldfly")]
+        variant: String,
+    },
+    /// Print a preset's config.json.
+    Config {
+        #[arg(long, default_value = "small")]
+        preset: String,
+    },
+    /// Time the denoiser, full plans and a training step on this machine.
+    Bench {
+        #[arg(long, default_value = "small")]
+        preset: String,
+        #[arg(long, default_value = "worldfly")]
+        variant: String,
+        /// Repetitions of each timed measurement (the median is reported).
+        #[arg(long, default_value_t = 5)]
+        iters: usize,
+        /// Batch size of the batched-plan and training-step measurements.
+        #[arg(long, default_value_t = 8)]
+        batch: usize,
+    },
+}
+
+fn millions(n: usize) -> String {
+    format!("{:.2} M", n as f64 / 1e6)
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
+fn time_it<F: FnMut() -> Result<()>>(iters: usize, mut f: F) -> Result<f64> {
+    f()?; // warm-up
+    let mut v = Vec::with_capacity(iters);
+    for _ in 0..iters.max(1) {
+        let t = Instant::now();
+        f()?;
+        v.push(t.elapsed().as_secs_f64());
+    }
+    Ok(median(v))
+}
+
+fn params(preset: &str, variant: &str) -> Result<()> {
+    let cfg = WorldFlyConfig::preset(preset)?.with_variant(variant.parse()?);
+    let (text, world, action) = cfg.parameter_counts();
+    let db = cfg.dual_branch();
+    println!("preset {preset}, variant {}", cfg.variant);
+    println!(
+        "  world branch  (D_world {}, {} layers, {} tokens): {}",
+        cfg.d_world,
+        cfg.num_layers,
+        db.world_tokens(),
+        millions(world)
+    );
+    println!(
+        "  action branch (D_act {}, {} layers, {} tokens): {}",
+        cfg.d_act,
+        cfg.num_layers,
+        db.action_branch_tokens(),
+        millions(action)
+    );
+    println!("  denoiser total: {}", millions(world + action));
+    println!("  text encoder (T5, d_model {}, {} layers): {}", cfg.text.d_model, cfg.text.num_layers, millions(text));
+    println!("  total without the frame codec: {}", millions(text + world + action));
+    let coupling: Vec<usize> = (0..cfg.num_layers).filter(|&i| db.is_coupling_layer(i)).map(|i| i + 1).collect();
+    println!("  coupling layers (1-based): {coupling:?}");
+    println!("  denoiser matmul GFLOP per step (batch 1, 32 text tokens): {:.2}", db.matmul_flops_per_step(1, 32) / 1e9);
+    Ok(())
+}
+
+fn bench_tokenizer() -> Result<InstructionTokenizer> {
+    let words = [
+        "fly", "forward", "along", "the", "street", "turn", "left", "right", "at", "second", "intersection", "go",
+        "up", "above", "red", "building", "then", "move", "down", "stop", "near", "tall", "tower", "follow", "road",
+        "until", "park", "crossing", "blue", "glass", "roof", "after", "passing",
+    ];
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let corpus: Vec<String> = (0..200)
+        .map(|_| {
+            (0..12).map(|_| words[rand::Rng::random_range(&mut rng, 0..words.len())]).collect::<Vec<_>>().join(" ")
+        })
+        .collect();
+    Ok(InstructionTokenizer::train(&corpus, 200, 0)?)
+}
+
+fn matmul_gflops(n: usize, iters: usize) -> Result<f64> {
+    let dev = Device::Cpu;
+    let a = Tensor::randn(0f32, 1.0, (n, n), &dev)?;
+    let b = Tensor::randn(0f32, 1.0, (n, n), &dev)?;
+    let t = time_it(iters, || {
+        a.matmul(&b)?;
+        Ok(())
+    })?;
+    Ok(2.0 * (n as f64).powi(3) / t / 1e9)
+}
+
+fn bench(preset: &str, variant: &str, iters: usize, batch: usize) -> Result<()> {
+    let cfg = WorldFlyConfig::preset(preset)?.with_variant(variant.parse::<Variant>()?);
+    let dev = Device::Cpu;
+    println!(
+        "bench preset {preset}, variant {}, threads {}",
+        cfg.variant,
+        std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "default".into())
+    );
+    let mm1 = matmul_gflops(1024, iters)?;
+    let mm2 = matmul_gflops(2048, iters.min(3))?;
+    let mm = mm1.max(mm2);
+    println!("matmul f32: 1024^3 {mm1:.1} GFLOP/s, 2048^3 {mm2:.1} GFLOP/s (reference: {mm:.1})");
+
+    let model = WorldFly::random_init(cfg.clone(), bench_tokenizer()?, &dev, 0)?;
+    let instruction = "fly forward along the street and turn left at the second intersection then stop near the tall tower";
+    let (w, h) = (cfg.image_width, cfg.image_height);
+    let frame = |s: u8| {
+        FrameInput::Rgb8(Rgb8Image { width: w, height: h, data: (0..w * h * 3).map(|i| (i as u8).wrapping_mul(s)).collect() })
+    };
+    let request = |steps: usize, frames: bool| PlanInput {
+        instruction: Instruction::Text(instruction.into()),
+        frames: vec![frame(1), frame(3), frame(5)],
+        denoising_steps: Some(steps),
+        seed: 1,
+        return_future_frames: frames,
+    };
+
+    // One denoiser evaluation at batch 1 and at `batch`.
+    let db = cfg.dual_branch();
+    let text = model.encode_instruction(instruction)?;
+    let history = model.encode_frames(&request(1, false).frames)?;
+    let tm = model.transformer();
+    for b in [1usize, batch] {
+        let hidden = text.hidden.unsqueeze(0)?.repeat((b, 1, 1))?;
+        let mask = Tensor::ones((b, text.tokens), DType::F32, &dev)?;
+        let tctx = tm.prepare_text(&hidden, &mask)?;
+        let hist = Tensor::stack(&history.iter().map(|z| z.0.clone()).collect::<Vec<_>>(), 0)?.unsqueeze(0)?.repeat((b, 1, 1, 1, 1))?;
+        let hctx = tm.prepare_history(&hist)?;
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let fut = seeded_normal(&mut rng, &[b, cfg.chunk_length, cfg.latent_channels, cfg.latent_height, cfg.latent_width], &dev)?;
+        let act = seeded_normal(&mut rng, &[b, cfg.chunk_length, cfg.action_dim], &dev)?;
+        let tau = Tensor::full(0.5f32, b, &dev)?;
+        let fut_opt = cfg.variant.has_world_branch().then_some(&fut);
+        let t_infer = time_it(iters * 4, || {
+            tm.forward(&hctx, &tctx, fut_opt, &act, &tau, Exec::Infer)?;
+            Ok(())
+        })?;
+        let t_train = time_it(iters * 2, || {
+            tm.forward(&hctx, &tctx, fut_opt, &act, &tau, Exec::Train)?;
+            Ok(())
+        })?;
+        let flops = db.matmul_flops_per_step(b, text.tokens);
+        println!(
+            "denoising step, batch {b}: {:.2} ms fused / {:.2} ms differentiable path; {:.2} GFLOP -> {:.1} GFLOP/s ({:.0}% of matmul)",
+            t_infer * 1e3,
+            t_train * 1e3,
+            flops / 1e9,
+            flops / t_infer / 1e9,
+            100.0 * flops / t_infer / 1e9 / mm
+        );
+    }
+
+    // Full plans (text + encode + S steps + decode) at batch 1.
+    for steps in [10usize, 50] {
+        for frames in [false, true] {
+            let r = request(steps, frames);
+            let mut last = None;
+            let t = time_it(iters, || {
+                last = Some(model.plan(std::slice::from_ref(&r))?);
+                Ok(())
+            })?;
+            let timings = last.context("no plan")?[0].timings;
+            println!(
+                "full plan, {steps} steps, batch 1{}: {:.1} ms (text {:.1}, encode {:.1}, denoise {:.1}, decode {:.1})",
+                if frames { ", with future frames" } else { "" },
+                t * 1e3,
+                timings.text_ms,
+                timings.encode_ms,
+                timings.denoise_ms,
+                timings.decode_ms
+            );
+        }
+    }
+    let rs: Vec<PlanInput> = (0..batch).map(|_| request(10, false)).collect();
+    let t = time_it(iters.min(3), || {
+        model.plan(&rs)?;
+        Ok(())
+    })?;
+    println!("full plan, 10 steps, batch {batch}: {:.1} ms ({:.1} ms per request)", t * 1e3, t * 1e3 / batch as f64);
+    let per_plan = model.plan(std::slice::from_ref(&request(10, false)))?;
+    let _ = per_plan;
+
+    // One training step (T5 + denoiser forward, backward, AdamW) at `batch`.
+    let vm = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
+    let t5 = T5TextEncoder::new(&cfg.text, vb.pp("text"))?;
+    let den = DualBranchTransformer::new(&db, vb.pp("transformer"))?;
+    let mut opt = candle_nn::AdamW::new(vm.all_vars(), candle_nn::ParamsAdamW { lr: 1e-4, ..Default::default() })?;
+    let tok = model.tokenizer().encode(instruction, cfg.max_instruction_tokens)?;
+    let batch_tok = vec![tok; batch];
+    let (ids, mask) = worldfly_model::text::pad_batch(&batch_tok, model.tokenizer().pad_id(), &dev)?;
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let (c, lh, lw) = (cfg.latent_channels, cfg.latent_height, cfg.latent_width);
+    let targets = FlowTargets {
+        history: seeded_normal(&mut rng, &[batch, cfg.history_length, c, lh, lw], &dev)?,
+        future: cfg.variant.has_world_branch().then(|| seeded_normal(&mut rng, &[batch, cfg.chunk_length, c, lh, lw], &dev)).transpose()?,
+        actions: ActionNormalizer::from_table().targets_tensor(&vec![vec![Primitive::Forward3m; cfg.chunk_length]; batch], &dev)?,
+    };
+    let t = time_it(iters.min(3), || {
+        let e = t5.forward(&ids, &mask)?;
+        let tctx = den.prepare_text(&e, &mask)?;
+        let noise = FlowNoise::sample(&targets, &mut rng)?;
+        let loss = flow_matching_loss(&den, &tctx, &targets, &noise, cfg.lambda_action)?;
+        opt.backward_step(&loss.total)?;
+        Ok(())
+    })?;
+    println!("training step (T5 + denoiser fwd/bwd + AdamW), batch {batch}: {:.0} ms", t * 1e3);
+    let (tp, wp, ap) = cfg.parameter_counts();
+    println!("parameters: text {}, world {}, action {}", millions(tp), millions(wp), millions(ap));
+    Ok(())
+}
+
+fn main() -> Result<()> {
+    let cli = Cli::parse();
+    match cli.cmd {
+        Cmd::Params { preset, variant } => params(&preset, &variant),
+        Cmd::Config { preset } => {
+            let cfg = WorldFlyConfig::preset(&preset)?;
+            println!("{}", serde_json::to_string_pretty(&cfg)?);
+            Ok(())
+        }
+        Cmd::Bench { preset, variant, iters, batch } => {
+            if iters == 0 || batch == 0 {
+                bail!("--iters and --batch must be positive");
+            }
+            bench(&preset, &variant, iters, batch)
+        }
+    }
+}

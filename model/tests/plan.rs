@@ -1,0 +1,139 @@
+//! The inference API on the `tiny` preset: shapes, determinism, batching,
+//! precomputed embeddings, save -> load.
+
+use candle_core::Device;
+use worldfly_model::text::InstructionTokenizer;
+use worldfly_model::{FrameInput, Instruction, PlanInput, PreparedPlan, Rgb8Image, Variant, WorldFly, WorldFlyConfig};
+
+fn tokenizer() -> InstructionTokenizer {
+    let corpus: Vec<String> = [
+        "fly forward along the street and turn left at the second intersection",
+        "go up above the red building then move right",
+        "turn right at the crossing and stop near the tall tower",
+        "move down and follow the road until the park",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    InstructionTokenizer::train(&corpus, 120, 0).unwrap()
+}
+
+fn frame(cfg: &WorldFlyConfig, shade: u8) -> FrameInput {
+    let (w, h) = (cfg.image_width, cfg.image_height);
+    let data = (0..w * h * 3).map(|i| ((i * 7) as u8).wrapping_add(shade)).collect();
+    FrameInput::Rgb8(Rgb8Image { width: w, height: h, data })
+}
+
+fn request(cfg: &WorldFlyConfig, text: &str, seed: u64, steps: usize, frames: bool) -> PlanInput {
+    PlanInput {
+        instruction: Instruction::Text(text.into()),
+        frames: vec![frame(cfg, 0), frame(cfg, 40), frame(cfg, 80)],
+        denoising_steps: Some(steps),
+        seed,
+        return_future_frames: frames,
+    }
+}
+
+fn vectors(o: &worldfly_model::PlanOutput) -> Vec<[f32; 8]> {
+    o.actions.iter().map(|a| a.vector).collect()
+}
+
+fn max_diff(a: &[[f32; 8]], b: &[[f32; 8]]) -> f32 {
+    a.iter().flatten().zip(b.iter().flatten()).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+}
+
+#[test]
+fn plan_shapes_determinism_and_batching() {
+    let cfg = WorldFlyConfig::tiny();
+    let model = WorldFly::random_init(cfg.clone(), tokenizer(), &Device::Cpu, 7).unwrap();
+    let a = request(&cfg, "fly forward along the street and turn left", 1, 10, true);
+    let b = request(&cfg, "go up above the red building then move right at the park and stop", 2, 10, false);
+
+    let t = std::time::Instant::now();
+    let single = model.plan(std::slice::from_ref(&a)).unwrap();
+    eprintln!("tiny plan, 10 steps, batch 1: {:?} ({:?})", t.elapsed(), single[0].timings);
+    let o = &single[0];
+    assert_eq!(o.actions.len(), cfg.chunk_length);
+    assert_eq!(o.invalid_actions, o.actions.iter().filter(|x| !x.decoded.valid).count());
+    assert_eq!(o.denoising_steps, 10);
+    let frames = o.future_frames.as_ref().unwrap();
+    assert_eq!(frames.len(), cfg.chunk_length);
+    for f in frames {
+        assert_eq!((f.width, f.height, f.data.len()), (cfg.image_width, cfg.image_height, 3 * cfg.image_width * cfg.image_height));
+    }
+    assert!(!o.instruction_truncated);
+    assert!(o.instruction_tokens >= 2);
+
+    // Same seed, same answer; another seed, another answer.
+    let again = model.plan(std::slice::from_ref(&a)).unwrap();
+    assert_eq!(vectors(&again[0]), vectors(o));
+    assert_eq!(again[0].future_frames, o.future_frames);
+    let mut other = a.clone();
+    other.seed = 99;
+    assert_ne!(vectors(&model.plan(&[other]).unwrap()[0]), vectors(o));
+
+    // A batch gives each request what it gets alone (up to float rounding),
+    // whatever the other request's instruction length or step count.
+    let c = request(&cfg, "stop", 3, 5, false);
+    let batch = model.plan(&[a.clone(), b.clone(), c.clone()]).unwrap();
+    let alone_b = model.plan(std::slice::from_ref(&b)).unwrap();
+    let alone_c = model.plan(std::slice::from_ref(&c)).unwrap();
+    assert!(max_diff(&vectors(&batch[0]), &vectors(o)) < 1e-4);
+    assert!(max_diff(&vectors(&batch[1]), &vectors(&alone_b[0])) < 1e-4);
+    assert!(max_diff(&vectors(&batch[2]), &vectors(&alone_c[0])) < 1e-4);
+    assert_eq!(batch[2].denoising_steps, 5);
+    assert!(batch[1].future_frames.is_none());
+
+    // Precomputed instruction embedding and frame latents give the same plan.
+    let text = model.encode_instruction("fly forward along the street and turn left").unwrap();
+    let history = model.encode_frames(&a.frames).unwrap();
+    let prepared = PreparedPlan { text, history, denoising_steps: Some(10), seed: 1, return_future_frames: false };
+    let p = model.plan_with(&[prepared]).unwrap();
+    assert_eq!(vectors(&p[0]), vectors(o));
+}
+
+#[test]
+fn long_instructions_are_truncated_and_bad_inputs_are_named() {
+    let cfg = WorldFlyConfig::tiny();
+    let model = WorldFly::random_init(cfg.clone(), tokenizer(), &Device::Cpu, 3).unwrap();
+    let long = "fly forward along the street ".repeat(40);
+    let o = model.plan(&[request(&cfg, &long, 1, 2, false)]).unwrap();
+    assert!(o[0].instruction_truncated);
+    assert_eq!(o[0].instruction_tokens, cfg.max_instruction_tokens);
+
+    let mut r = request(&cfg, "go", 1, 2, false);
+    r.frames.pop();
+    let err = model.plan(&[r]).unwrap_err().to_string();
+    assert!(err.contains("frames"), "{err}");
+    let mut r = request(&cfg, "go", 1, 2, false);
+    r.frames[0] = FrameInput::Rgb8(Rgb8Image { width: 5, height: 5, data: vec![0; 75] });
+    assert!(model.plan(&[r]).unwrap_err().to_string().contains("frames"));
+    let r = request(&cfg, "go", 1, 0, false);
+    assert!(model.plan(&[r]).unwrap_err().to_string().contains("denoising_steps"));
+    let r = request(&cfg, "   ", 1, 2, false);
+    assert!(model.plan(&[r]).unwrap_err().to_string().contains("instruction"));
+}
+
+#[test]
+fn save_then_load_gives_identical_plans_for_every_variant() {
+    for variant in [Variant::WorldFly, Variant::NoCoupling, Variant::ActionOnly] {
+        let cfg = WorldFlyConfig::tiny().with_variant(variant);
+        let model = WorldFly::random_init(cfg.clone(), tokenizer(), &Device::Cpu, 11).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        model.save(dir.path()).unwrap();
+        let sha = worldfly_model::model_sha256(dir.path()).unwrap();
+        assert_eq!(sha, worldfly_model::model_sha256(dir.path()).unwrap());
+        let loaded = WorldFly::load(dir.path(), &Device::Cpu).unwrap();
+        assert_eq!(loaded.config(), model.config());
+        let r = request(&cfg, "turn right at the crossing", 5, 4, true);
+        let (x, y) = (model.plan(std::slice::from_ref(&r)).unwrap(), loaded.plan(&[r]).unwrap());
+        assert_eq!(vectors(&x[0]), vectors(&y[0]), "{variant}");
+        assert_eq!(x[0].future_frames, y[0].future_frames, "{variant}");
+        assert_eq!(x[0].future_frames.is_some(), variant.has_world_branch());
+        // Random init is deterministic in its seed.
+        let again = WorldFly::random_init(cfg.clone(), tokenizer(), &Device::Cpu, 11).unwrap();
+        let dir2 = tempfile::tempdir().unwrap();
+        again.save(dir2.path()).unwrap();
+        assert_eq!(worldfly_model::model_sha256(dir2.path()).unwrap(), sha, "{variant}");
+    }
+}
