@@ -155,6 +155,7 @@ impl<'a> EpisodeRunner<'a> {
 
     /// Score the finished (or abandoned) episode.
     pub fn record(&self) -> EpisodeRecord {
+        let reference: Vec<[f64; 3]> = self.episode.expert_poses().iter().map(|p| p.position).collect();
         EpisodeRecord::score(
             self.episode.id.clone(),
             self.positions.clone(),
@@ -164,6 +165,7 @@ impl<'a> EpisodeRunner<'a> {
             self.steps,
             self.config.success_radius,
         )
+        .with_ndtw(&reference, self.config.success_radius)
     }
 }
 

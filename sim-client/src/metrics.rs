@@ -90,6 +90,40 @@ pub fn spl(success: bool, expert_length: f64, agent_length: f64) -> f64 {
     }
 }
 
+/// Consecutive duplicates removed (turns add a position without moving).
+fn distinct_points(ps: &[[f64; 3]]) -> Vec<[f64; 3]> {
+    let mut out: Vec<[f64; 3]> = Vec::with_capacity(ps.len());
+    for p in ps {
+        if out.last() != Some(p) {
+            out.push(*p);
+        }
+    }
+    out
+}
+
+/// nDTW (VLN-CE): exp(-DTW(agent, reference) / (|reference| * r)), with DTW the
+/// dynamic-time-warping sum of 3D distances; consecutive duplicate points are
+/// dropped first. 1 for a path that retraces the reference, towards 0 as it
+/// strays. `None` for an empty path or reference.
+pub fn ndtw(agent: &[[f64; 3]], reference: &[[f64; 3]], radius: f64) -> Option<f64> {
+    let (a, r) = (distinct_points(agent), distinct_points(reference));
+    if a.is_empty() || r.is_empty() || radius <= 0.0 {
+        return None;
+    }
+    let mut prev = vec![f64::INFINITY; r.len() + 1];
+    prev[0] = 0.0;
+    let mut cur = vec![f64::INFINITY; r.len() + 1];
+    for p in &a {
+        cur[0] = f64::INFINITY;
+        for (j, q) in r.iter().enumerate() {
+            let best = prev[j].min(prev[j + 1]).min(cur[j]);
+            cur[j + 1] = distance(*p, *q) + best;
+        }
+        std::mem::swap(&mut prev, &mut cur);
+    }
+    Some((-prev[r.len()] / (r.len() as f64 * radius)).exp())
+}
+
 /// One finished episode, as written to a line of `episodes.jsonl`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeRecord {
@@ -111,6 +145,9 @@ pub struct EpisodeRecord {
     pub goal: [f64; 3],
     /// Visited collision-free positions, the start first.
     pub positions: Vec<[f64; 3]>,
+    /// nDTW against the expert's path, when the reference was given.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ndtw: Option<f64>,
 }
 
 impl EpisodeRecord {
@@ -138,7 +175,14 @@ impl EpisodeRecord {
             ended_by,
             goal,
             positions,
+            ndtw: None,
         }
+    }
+
+    /// Add nDTW against the expert's positions.
+    pub fn with_ndtw(mut self, reference: &[[f64; 3]], radius: f64) -> Self {
+        self.ndtw = ndtw(&self.positions, reference, radius);
+        self
     }
 }
 
@@ -227,6 +271,9 @@ pub struct Summary {
     pub collision_rate: f64,
     pub mean_steps: f64,
     pub mean_path_length: f64,
+    /// Mean nDTW over the episodes that carry one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ndtw: Option<f64>,
     pub ended_by: EndedByCounts,
     pub by_length: ByLength,
 }
@@ -252,6 +299,10 @@ impl Summary {
             collision_rate: rate(|r| r.ended_by == EndedBy::Collision),
             mean_steps: mean(records.iter().map(|r| r.steps as f64)),
             mean_path_length: mean(records.iter().map(|r| r.path_length)),
+            ndtw: {
+                let v: Vec<f64> = records.iter().filter_map(|r| r.ndtw).collect();
+                (!v.is_empty()).then(|| mean(v.into_iter()))
+            },
             ended_by,
             by_length: ByLength {
                 short: GroupMetrics::of(&short),
@@ -283,6 +334,9 @@ impl Summary {
             "ended by: stop {}, invalid_action {}, collision {}, max_steps {}\n",
             self.ended_by.stop, self.ended_by.invalid_action, self.ended_by.collision, self.ended_by.max_steps
         ));
+        if let Some(n) = self.ndtw {
+            s.push_str(&format!("nDTW (%) {:.1}\n", 100.0 * n));
+        }
         s.push_str("length   episodes   NE (m)   SR (%)  SPL (%)\n");
         for (name, g) in [("short", &self.by_length.short), ("medium", &self.by_length.medium), ("long", &self.by_length.long)] {
             s.push_str(&format!("{:<8} {:8} {:8.2} {:8.1} {:8.2}\n", name, g.episodes, g.ne, 100.0 * g.sr, 100.0 * g.spl));
@@ -368,6 +422,23 @@ mod tests {
     fn rec(id: &str, expert_length: f64, success: bool, ended_by: EndedBy) -> EpisodeRecord {
         let end = if success { [10.0, 0.0, 10.0] } else { [40.0, 0.0, 10.0] };
         EpisodeRecord::score(id, vec![[10.0, 0.0, 40.0], end], G, expert_length, ended_by, 4, 12.0)
+    }
+
+    #[test]
+    fn ndtw_hand_computed() {
+        let reference = [[0.0, 0.0, 0.0], [3.0, 0.0, 0.0], [6.0, 0.0, 0.0]];
+        assert_eq!(ndtw(&reference, &reference, 12.0), Some(1.0));
+        // Duplicates (turns in place) do not change it.
+        let with_turns = [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [3.0, 0.0, 0.0], [6.0, 0.0, 0.0], [6.0, 0.0, 0.0]];
+        assert_eq!(ndtw(&with_turns, &reference, 12.0), Some(1.0));
+        // Shifted 4 m sideways: every match costs 4, DTW = 3 * 4 = 12, nDTW = exp(-12 / 36).
+        let shifted: Vec<[f64; 3]> = reference.iter().map(|p| [p[0], 4.0, 0.0]).collect();
+        let got = ndtw(&shifted, &reference, 12.0).unwrap();
+        assert!((got - (-12.0f64 / 36.0).exp()).abs() < 1e-12, "{got}");
+        // Stopping at the start: DTW = 0 + 3 + 6 = 9.
+        let got = ndtw(&reference[..1], &reference, 12.0).unwrap();
+        assert!((got - (-9.0f64 / 36.0).exp()).abs() < 1e-12, "{got}");
+        assert_eq!(ndtw(&[], &reference, 12.0), None);
     }
 
     #[test]
