@@ -161,13 +161,13 @@ impl ConvVaeConfig {
     /// per frame, 112 world tokens for 3 history + 4 future frames (the size
     /// the `small` world model is budgeted for). 8 latent channels keep the
     /// paper's compression ratio (LTX-Video: 128 x 7 x 7 for 224x224x3, 1/24;
-    /// here 8x8x8 for 64x64x3, also 1/24). Channels 24/48/48/96 with one res
-    /// block per level keep encode at a few ms per frame on 2 cores and let the
-    /// trainer fit it on simulator frames well inside an hour.
+    /// here 8x8x8 for 64x64x3, also 1/24). Channels 16/32/32/64 with one res
+    /// block per level: the cost is dominated by the 64x64 level, so channels
+    /// are kept low there (24 base channels measured ~2.3x slower).
     pub fn small() -> Self {
         Self {
             image_size: [64, 64],
-            base_channels: 24,
+            base_channels: 16,
             channel_multipliers: vec![1, 2, 2, 4],
             num_res_blocks: 1,
             latent_channels: 8,
