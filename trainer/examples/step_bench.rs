@@ -52,6 +52,8 @@ fn main() -> anyhow::Result<()> {
         future: Some(Tensor::randn(0f32, 1f32, (batch, cfg.chunk_length, c, lh, lw), &dev)?),
         actions: Tensor::randn(0f32, 1f32, (batch, cfg.chunk_length, 8), &dev)?,
     };
+    let flops = cfg.dual_branch().matmul_flops_per_step(batch, 24);
+    println!("denoiser matmul FLOPs per forward at batch {batch}: {:.2} GFLOP (x3 for fwd+bwd)", flops / 1e9);
     for i in 0..4 {
         let t = Instant::now();
         let text = policy.text.forward(&ids, &mask)?;
@@ -61,7 +63,12 @@ fn main() -> anyhow::Result<()> {
         let t_fwd = t.elapsed();
         let _g = loss.total.backward()?;
         let dt = t.elapsed();
-        println!("policy step {i}: fwd {t_fwd:?} fwd+bwd {dt:?} = {:.1} samples/s (batch {batch}) peak RSS {:.0} MB", batch as f64 / dt.as_secs_f64(), rss_mb());
+        println!(
+            "policy step {i}: fwd {t_fwd:?} ({:.1} GFLOP/s) fwd+bwd {dt:?} = {:.1} samples/s (batch {batch}) peak RSS {:.0} MB",
+            flops / 1e9 / t_fwd.as_secs_f64(),
+            batch as f64 / dt.as_secs_f64(),
+            rss_mb()
+        );
     }
     Ok(())
 }

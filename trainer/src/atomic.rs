@@ -93,6 +93,7 @@ where
         for entry in std::fs::read_dir(&tmp).map_err(|e| TrainerError::io(&tmp, e))? {
             let entry = entry.map_err(|e| TrainerError::io(&tmp, e))?;
             if entry.file_type().map_err(|e| TrainerError::io(entry.path(), e))?.is_file() {
+                make_world_readable(&entry.path())?;
                 sync_path(&entry.path())?;
             }
         }
@@ -104,6 +105,19 @@ where
         let _ = std::fs::remove_dir_all(&tmp);
     }
     result
+}
+
+/// Artefacts are read by other processes (the server, possibly as another
+/// user in a container); some writers create files 0600, so normalise to 0644.
+fn make_world_readable(path: &Path) -> Result<()> {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        std::fs::set_permissions(path, std::fs::Permissions::from_mode(0o644)).map_err(|e| TrainerError::io(path, e))?;
+    }
+    #[cfg(not(unix))]
+    let _ = path;
+    Ok(())
 }
 
 /// Removes interrupted temporaries (names starting with [`TMP_PREFIX`]) in `dir`.

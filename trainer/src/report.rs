@@ -76,7 +76,10 @@ pub fn plot_loss_curve(path: &Path, log: &[LogEntry], title: &str) -> Result<()>
     let max_step = log.iter().map(|e| e.step).max().unwrap_or(1).max(1) as f64;
     let values = log.iter().flat_map(|e| [Some(e.loss), e.loss_world, Some(e.loss_action)]).flatten().filter(|v| v.is_finite() && *v > 0.0);
     let (lo, hi) = values.fold((f64::INFINITY, 0f64), |(lo, hi), v| (lo.min(v), hi.max(v)));
-    let (lo, hi) = if lo.is_finite() && hi > lo { (lo * 0.8, hi * 1.25) } else { (1e-3, 10.0) };
+    let (lo, hi) = if lo.is_finite() && hi > lo { (lo, hi) } else { (0.0, 1.0) };
+    // Linear axis: flow-matching losses stay within about a decade, where a
+    // log axis gets too few labelled ticks to read.
+    let (lo, hi) = ((lo - 0.05 * (hi - lo)).max(0.0), hi + 0.05 * (hi - lo));
     let root = BitMapBackend::new(path, (960, 600)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| perr(&e))?;
     let mut chart = ChartBuilder::on(&root)
@@ -84,9 +87,9 @@ pub fn plot_loss_curve(path: &Path, log: &[LogEntry], title: &str) -> Result<()>
         .margin(12)
         .x_label_area_size(40)
         .y_label_area_size(70)
-        .build_cartesian_2d(0f64..max_step, (lo..hi).log_scale())
+        .build_cartesian_2d(0f64..max_step, lo..hi)
         .map_err(|e| perr(&e))?;
-    chart.configure_mesh().x_desc("step").y_desc("flow-matching loss (log)").draw().map_err(|e| perr(&e))?;
+    chart.configure_mesh().x_desc("step").y_desc("flow-matching loss").y_labels(10).y_label_formatter(&|v| format!("{v:.3}")).draw().map_err(|e| perr(&e))?;
     let smooth = |xs: Vec<(f64, f64)>| -> Vec<(f64, f64)> {
         let w = (xs.len() / 25).max(1);
         (0..xs.len())
@@ -114,7 +117,7 @@ pub fn plot_loss_curve(path: &Path, log: &[LogEntry], title: &str) -> Result<()>
             .label(name)
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
     }
-    chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw().map_err(|e| perr(&e))?;
+    chart.configure_series_labels().position(SeriesLabelPosition::UpperRight).background_style(WHITE.mix(0.8)).border_style(BLACK).draw().map_err(|e| perr(&e))?;
     root.present().map_err(|e| perr(&e))?;
     Ok(())
 }
