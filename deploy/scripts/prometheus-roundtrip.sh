@@ -94,6 +94,7 @@ python3 "$HELPER" declared "$ROOT/server/src/metrics.rs" "$DASHBOARD" "$PROM_DIR
 # --- 3. the server -----------------------------------------------------------
 say "starting $SERVER_BIN --model $MODEL_DIR on free loopback ports"
 # No API key (the client runs without one), loopback, port 0 = any free port.
+: >"$TMP/server.out"; : >"$TMP/server.err"
 env -u WORLDFLY_API_KEY -u WORLDFLY_TLS_CERT -u WORLDFLY_TLS_KEY \
   "$SERVER_BIN" --model "$MODEL_DIR" --addr 127.0.0.1:0 --metrics-addr 127.0.0.1:0 \
   >"$TMP/server.out" 2>"$TMP/server.err" &
