@@ -166,23 +166,32 @@ pub async fn start(args: ServerArgs) -> anyhow::Result<RunningServer> {
             .serve_with_incoming_shutdown(TcpListenerStream::new(grpc_listener), shutdown_signal);
         tokio::pin!(serve);
 
-        let mut drain_rx = shutdown_rx.clone();
-        let outcome = tokio::select! {
-            r = &mut serve => r.map_err(anyhow::Error::from),
+        // Serve while the model loads; a failed load ends the server.
+        let loaded = tokio::select! {
+            r = &mut serve => Some(r.map_err(anyhow::Error::from)),
             failed = loader => match failed {
-                Ok(Some(e)) => Err(anyhow::anyhow!(e)),
-                // Loaded fine: keep serving until shutdown, then allow the drain timeout.
-                _ => {
+                Ok(Some(e)) => Some(Err(anyhow::anyhow!(e))),
+                Ok(None) => None,
+                Err(e) => Some(Err(anyhow::anyhow!("model loader task failed: {e}"))),
+            },
+        };
+        let outcome = match loaded {
+            Some(outcome) => outcome,
+            // Loaded: keep serving until shutdown, then allow grace + drain.
+            None => {
+                let mut drain_rx = shutdown_rx.clone();
+                let deadline = async move {
                     let _ = drain_rx.wait_for(|stop| *stop).await;
-                    match tokio::time::timeout(grace + drain, &mut serve).await {
-                        Ok(r) => r.map_err(anyhow::Error::from),
-                        Err(_) => {
-                            tracing::warn!("drain timeout passed with Plans still in flight; exiting");
-                            Ok(())
-                        }
+                    tokio::time::sleep(grace + drain).await;
+                };
+                tokio::select! {
+                    r = &mut serve => r.map_err(anyhow::Error::from),
+                    _ = deadline => {
+                        tracing::warn!("drain timeout passed with Plans still in flight; exiting");
+                        Ok(())
                     }
                 }
-            },
+            }
         };
         ready_state.close();
         metrics_task.abort();
