@@ -187,10 +187,13 @@ impl WorldFlyConfig {
 
     /// The bundled default: 64x64 internal resolution (frames resized on
     /// input), 8 x 8 x 8 latents, patch 2: 16 tokens per frame, 112 world
-    /// tokens; D_world 256 (4 heads of 64), D_act 128 (2 heads of 64),
-    /// 10 layers with a coupling block every 5 (the paper's N, two couplings),
-    /// T5 small (128-dim) trained from scratch. Sized for ~2 h of training on
-    /// 2 cores and ~0.2-0.3 s per 10-step plan (see the README's bench).
+    /// tokens; D_world 192 (3 heads of 64), D_act 128 (2 heads of 64),
+    /// 8 layers with a coupling block every 4 (two couplings, as the paper's
+    /// 28 / 5 gives five), T5 small (128-dim) trained from scratch:
+    /// 9.9 M denoiser parameters, 1.3 GFLOP per denoising step. A first cut
+    /// at D_world 256 / 10 layers (18 M, 2.6 GFLOP per step) measured
+    /// 130-190 ms per step on the shared 2-core machine, far over the
+    /// 0.2-0.4 s budget of a 10-step plan.
     pub fn small() -> Self {
         let codec = ConvVaeConfig::small();
         let text = T5Config::small();
@@ -204,11 +207,11 @@ impl WorldFlyConfig {
             chunk_length: 4,
             max_instruction_tokens: 250,
             text_dim: text.d_model,
-            d_world: 256,
+            d_world: 192,
             d_act: 128,
-            num_layers: 10,
-            coupling_every: 5,
-            world_heads: 4,
+            num_layers: 8,
+            coupling_every: 4,
+            world_heads: 3,
             act_heads: 2,
             mlp_ratio: 4,
             patch_size: 2,

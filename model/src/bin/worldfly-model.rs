@@ -142,6 +142,30 @@ fn bench(preset: &str, variant: &str, iters: usize, batch: usize) -> Result<()> 
     let mm2 = matmul_gflops(2048, iters.min(3))?;
     let mm = mm1.max(mm2);
     println!("matmul f32: 1024^3 {mm1:.1} GFLOP/s, 2048^3 {mm2:.1} GFLOP/s (reference: {mm:.1})");
+    // The shapes the world branch actually multiplies: tokens x D @ D x 4D
+    // (weights stored [out, in] and used transposed, as candle-nn's Linear).
+    {
+        let tokens = cfg.dual_branch().world_tokens().max(1);
+        let d = cfg.d_world.max(1);
+        let x = Tensor::randn(0f32, 1.0, (tokens, d), &dev)?;
+        let w = Tensor::randn(0f32, 1.0, (4 * d, d), &dev)?;
+        let wt = w.t()?.contiguous()?;
+        let f = 2.0 * tokens as f64 * d as f64 * 4.0 * d as f64;
+        let t_t = time_it(iters * 20, || {
+            x.matmul(&w.t()?)?;
+            Ok(())
+        })?;
+        let t_c = time_it(iters * 20, || {
+            x.matmul(&wt)?;
+            Ok(())
+        })?;
+        println!(
+            "matmul at the model's shape {tokens}x{d} @ {d}x{}: {:.1} GFLOP/s (transposed weight), {:.1} GFLOP/s (contiguous)",
+            4 * d,
+            f / t_t / 1e9,
+            f / t_c / 1e9
+        );
+    }
 
     let model = WorldFly::random_init(cfg.clone(), bench_tokenizer()?, &dev, 0)?;
     let instruction = "fly forward along the street and turn left at the second intersection then stop near the tall tower";
@@ -253,6 +277,12 @@ fn bench(preset: &str, variant: &str, iters: usize, batch: usize) -> Result<()> 
 }
 
 fn main() -> Result<()> {
+    // candle re-derives its thread count on every matmul when RAYON_NUM_THREADS
+    // is unset (parsing /proc/cpuinfo each time); pin it once.
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        let n = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+        std::env::set_var("RAYON_NUM_THREADS", n.to_string());
+    }
     let cli = Cli::parse();
     match cli.cmd {
         Cmd::Params { preset, variant } => params(&preset, &variant),

@@ -186,6 +186,17 @@ impl CrossAttention {
     }
 }
 
+/// GELU, tanh approximation (DiT's and PyTorch's `GELU(approximate="tanh")`),
+/// computed as `x * sigmoid(2 sqrt(2/pi) (x + 0.044715 x^3))`, the same
+/// function since `(1 + tanh(z)) / 2 = sigmoid(2z)`. candle's `gelu` calls
+/// libm `tanhf` per element, which took ~12% of a `small` denoising step in
+/// perf; `sigmoid` uses `expf` and has a backward pass.
+pub fn gelu_tanh(x: &Tensor) -> Result<Tensor> {
+    let x3 = (x.sqr()? * x)?;
+    let z = (x + x3.affine(0.044715, 0.0)?)?.affine(2.0 * (2.0 / std::f64::consts::PI).sqrt(), 0.0)?;
+    x * candle_nn::ops::sigmoid(&z)?
+}
+
 /// Two-layer GELU MLP (tanh approximation, as DiT).
 #[derive(Debug, Clone)]
 pub struct Mlp {
@@ -199,6 +210,18 @@ impl Mlp {
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.fc2.forward(&self.fc1.forward(x)?.gelu()?)
+        self.fc2.forward(&gelu_tanh(&self.fc1.forward(x)?)?)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn gelu_tanh_equals_candles_gelu() {
+        let x = Tensor::arange(-600i64, 600, &Device::Cpu).unwrap().to_dtype(DType::F32).unwrap().affine(0.01, 0.0).unwrap();
+        let d = (gelu_tanh(&x).unwrap() - x.gelu().unwrap()).unwrap().abs().unwrap().max_all().unwrap();
+        assert!(d.to_scalar::<f32>().unwrap() < 1e-5);
     }
 }
