@@ -167,7 +167,12 @@ fn bench(preset: &str, variant: &str, iters: usize, batch: usize) -> Result<()> 
         );
     }
 
-    let model = WorldFly::random_init(cfg.clone(), bench_tokenizer()?, &dev, 0)?;
+    // Benchmark what the server runs: a model loaded from a directory (frozen
+    // weights, which keep the contiguous transposed copies of `Linear`).
+    let dir = std::env::temp_dir().join(format!("worldfly-bench-{}", std::process::id()));
+    WorldFly::random_init(cfg.clone(), bench_tokenizer()?, &dev, 0)?.save(&dir)?;
+    let model = WorldFly::load(&dir, &dev)?;
+    let _ = std::fs::remove_dir_all(&dir);
     let instruction = "fly forward along the street and turn left at the second intersection then stop near the tall tower";
     let (w, h) = (cfg.image_width, cfg.image_height);
     let frame = |s: u8| {

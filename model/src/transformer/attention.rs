@@ -8,7 +8,7 @@
 //!   kernels. A test checks both paths agree within 1e-5.
 
 use candle_core::{DType, Device, Module, Result, Tensor, D};
-use candle_nn::{Init, Linear, VarBuilder};
+use candle_nn::{Init, VarBuilder};
 
 /// Which implementation of the non-matmul ops to run.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -25,12 +25,55 @@ pub enum Exec {
 /// which is the failure our gradient test must be able to detect.
 pub const INIT_STD: f64 = 0.02;
 
+/// A linear layer, weights `[out, in]` (the PyTorch / candle-nn layout and
+/// names `weight`, `bias`).
+///
+/// Frozen weights (loaded from a checkpoint, not trainable `Var`s) also keep
+/// a contiguous `[in, out]` copy: candle's CPU gemm measured ~2x faster at the
+/// model's shapes (112 x 192 @ 192 x 768: 49 vs 23 GFLOP/s) with a
+/// contiguous right-hand side than with the transposed view candle-nn uses.
+/// Trainable weights never get the copy (it would go stale after an update).
+#[derive(Debug, Clone)]
+pub struct Linear {
+    weight: Tensor,
+    weight_t: Option<Tensor>,
+    bias: Option<Tensor>,
+}
+
+impl Linear {
+    pub fn new(weight: Tensor, bias: Option<Tensor>) -> Result<Self> {
+        let weight_t = if weight.is_variable() { None } else { Some(weight.t()?.contiguous()?) };
+        Ok(Self { weight, weight_t, bias })
+    }
+}
+
+impl Module for Linear {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let dims = x.dims().to_vec();
+        let k = *dims.last().ok_or_else(|| candle_core::Error::Msg("linear on a scalar".into()))?;
+        let rows: usize = dims[..dims.len() - 1].iter().product();
+        let x2 = x.reshape((rows, k))?;
+        let y = match &self.weight_t {
+            Some(wt) => x2.matmul(wt)?,
+            None => x2.matmul(&self.weight.t()?)?,
+        };
+        let y = match &self.bias {
+            Some(b) => y.broadcast_add(b)?,
+            None => y,
+        };
+        let mut out = dims;
+        let last = out.len() - 1;
+        out[last] = y.dim(1)?;
+        y.reshape(out)
+    }
+}
+
 /// A linear layer with N(0, 0.02) weights and zero bias, named
 /// `{prefix}.weight` / `{prefix}.bias` like candle-nn's.
 pub fn linear(in_dim: usize, out_dim: usize, bias: bool, vb: VarBuilder) -> Result<Linear> {
     let weight = vb.get_with_hints((out_dim, in_dim), "weight", Init::Randn { mean: 0.0, stdev: INIT_STD })?;
     let bias = if bias { Some(vb.get_with_hints(out_dim, "bias", Init::Const(0.0))?) } else { None };
-    Ok(Linear::new(weight, bias))
+    Linear::new(weight, bias)
 }
 
 /// A learned table (position embeddings), N(0, 0.02).

@@ -24,9 +24,9 @@
 //!   choice for text cross-attention).
 
 use candle_core::{Module, Result, Tensor};
-use candle_nn::{Linear, VarBuilder};
+use candle_nn::VarBuilder;
 
-use super::attention::{linear, CrossAttention, Exec, KeyValues, Mlp, PlainNorm, SelfAttention};
+use super::attention::{linear, CrossAttention, Linear, Exec, KeyValues, Mlp, PlainNorm, SelfAttention};
 
 /// The six adaLN vectors of one block, each `[B, 1, D]`.
 #[derive(Debug, Clone)]

@@ -31,10 +31,10 @@ pub mod blocks;
 pub mod config;
 
 use candle_core::{DType, Device, Module, Result, Tensor, D};
-use candle_nn::{Linear, VarBuilder};
+use candle_nn::VarBuilder;
 
 pub use attention::Exec;
-use attention::{linear, table, KeyValues, PlainNorm};
+use attention::{linear, table, KeyValues, Linear, PlainNorm};
 use blocks::{modulate, BranchBlock};
 pub use config::{DualBranchConfig, Variant};
 
