@@ -3,8 +3,17 @@
 use clap::Parser;
 use worldfly_server::{init_logging, start, ServerArgs};
 
-#[tokio::main]
-async fn main() -> anyhow::Result<()> {
+fn main() -> anyhow::Result<()> {
+    // candle's CPU matmul re-reads /proc/cpuinfo on every call unless the
+    // thread count is given; set it before any thread exists.
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        let n = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+        std::env::set_var("RAYON_NUM_THREADS", n.to_string());
+    }
+    tokio::runtime::Builder::new_multi_thread().enable_all().build()?.block_on(serve())
+}
+
+async fn serve() -> anyhow::Result<()> {
     let args = ServerArgs::parse();
     init_logging(args.log_format);
     let server = start(args).await?;
