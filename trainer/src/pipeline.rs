@@ -124,6 +124,10 @@ pub struct TrainState {
     pub rng: String,
     pub data_cursor: DataCursor,
     pub dataset_fingerprint: String,
+    /// SHA-256 of the VAE whose latents the policy was trained on: a
+    /// re-fitted VAE makes the checkpoint's policy meaningless.
+    #[serde(default)]
+    pub vae_sha256: String,
 }
 
 /// What a finished (or halted) run reports.
@@ -329,7 +333,7 @@ pub fn run(rc: &RunConfig, device: &Device) -> Result<RunSummary> {
     let (train_samples, holdout_samples) = split_holdout(&train, rc.holdout_fraction, rc.seed);
 
     // (d) WorldFly training.
-    let summary = train_policy(rc, &cfg, &tokenizer, &train, &train_samples, device)?;
+    let summary = train_policy(rc, &cfg, &tokenizer, &train, &train_samples, &vae_sha, device)?;
     let Some((policy, log)) = summary.0 else {
         return Ok(summary.1);
     };
@@ -509,6 +513,7 @@ fn train_policy(
     tok: &InstructionTokenizer,
     train: &Prepared,
     samples: &[SampleRef],
+    vae_sha: &str,
     device: &Device,
 ) -> Result<(Option<(Policy, Vec<LogEntry>)>, RunSummary)> {
     let schedule = LrSchedule { peak_lr: rc.lr, warmup_steps: rc.warmup_steps, total_steps: rc.steps, min_lr_ratio: rc.min_lr_ratio };
@@ -534,6 +539,7 @@ fn train_policy(
             expect("seed", state.seed == rc.seed, format!("--seed {}", state.seed))?;
             expect("variant", state.variant == rc.variant && state.preset == rc.preset, format!("--preset {} --variant {}", state.preset, state.variant))?;
             expect("data", state.dataset_fingerprint == train.ds.fingerprint, "another dataset".into())?;
+            expect("vae", state.vae_sha256 == vae_sha, format!("another VAE (sha256 {})", state.vae_sha256))?;
             load_into_varmap(&policy.varmap, &dir.join("model.safetensors"), device)?;
             let moments = candle_core::safetensors::load(dir.join("optimizer.safetensors"), device)
                 .map_err(|e| TrainerError::corrupt(dir, format!("unreadable optimizer.safetensors: {e}")))?;
@@ -570,6 +576,7 @@ fn train_policy(
             rng: "per step k: ChaCha8Rng::seed_from_u64(seed ^ purpose * 0x9E3779B97F4A7C15), set_stream(k); nothing else is carried".into(),
             data_cursor: sampler.cursor(step),
             dataset_fingerprint: train.ds.fingerprint.clone(),
+            vae_sha256: vae_sha.to_string(),
         };
         checkpoint::write(&ckpt_root, step, rc.keep_checkpoints, |d| {
             mckpt::save_varmaps(&d.join("model.safetensors"), &[&policy.varmap])?;

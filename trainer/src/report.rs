@@ -100,7 +100,8 @@ pub fn plot_loss_curve(path: &Path, log: &[LogEntry], title: &str) -> Result<()>
             })
             .collect()
     };
-    let series: Vec<(&str, RGBColor, Vec<(f64, f64)>)> = vec![
+    type Series<'a> = (&'a str, RGBColor, Vec<(f64, f64)>);
+    let series: Vec<Series> = vec![
         ("total", RGBColor(30, 30, 30), log.iter().map(|e| (e.step as f64, e.loss)).collect()),
         ("L_W (world)", RGBColor(30, 100, 200), log.iter().filter_map(|e| e.loss_world.map(|w| (e.step as f64, w))).collect()),
         ("L_A (action)", RGBColor(200, 60, 40), log.iter().map(|e| (e.step as f64, e.loss_action)).collect()),
