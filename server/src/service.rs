@@ -184,13 +184,16 @@ impl Planner for PlannerService {
     }
 }
 
-/// The request's deadline from its `grpc-timeout` header, a couple of
-/// milliseconds early so that our DEADLINE_EXCEEDED reaches the client before
-/// the transport's own timer cancels the stream.
+/// The request's deadline from its `grpc-timeout` header, moved early by a
+/// fifth of the timeout (2 to 50 ms) so that our DEADLINE_EXCEEDED reaches the
+/// client before its own timer fires: tonic clients enforce the timeout
+/// locally and would report a bare CANCELLED instead. A job that has not
+/// started by then could not have finished in time anyway.
 fn grpc_deadline<T>(request: &Request<T>, received: Instant) -> Option<Instant> {
     let value = request.metadata().get("grpc-timeout")?.to_str().ok()?;
     let timeout = parse_grpc_timeout(value)?;
-    Some(received + timeout.saturating_sub(Duration::from_millis(2)))
+    let margin = (timeout / 5).clamp(Duration::from_millis(2), Duration::from_millis(50));
+    Some(received + timeout.saturating_sub(margin))
 }
 
 /// Parse the gRPC wire format of a timeout: up to 8 digits and a unit letter.

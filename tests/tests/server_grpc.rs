@@ -134,6 +134,7 @@ async fn a_full_queue_is_resource_exhausted_at_once_and_deadlines_are_honoured()
         a.max_queue = 1;
         a.max_batch_size = 1;
         a.batch_wait_ms = 0;
+        a.max_denoising_steps = 1000;
     })
     .await;
     let c = client(server.grpc_addr).await;
@@ -160,12 +161,14 @@ async fn a_full_queue_is_resource_exhausted_at_once_and_deadlines_are_honoured()
     // Keep the model busy, then send a request with a short deadline.
     let mut busy_client = c.clone();
     let busy = tokio::spawn({
-        let r = slow.clone();
+        let mut r = slow.clone();
+        // Long enough (about 1 s even on an idle machine) to outlast the short deadline.
+        r.options.as_mut().unwrap().denoising_steps = Some(1000);
         async move { busy_client.plan(r).await }
     });
     tokio::time::sleep(Duration::from_millis(20)).await;
     let mut short = Request::new(request(rgb8_frames(32, 32, 3)));
-    short.set_timeout(Duration::from_millis(50));
+    short.set_timeout(Duration::from_millis(250));
     let status = c.clone().plan(short).await.unwrap_err();
     assert_eq!(status.code(), Code::DeadlineExceeded, "{status:?}");
     busy.await.unwrap().unwrap();
