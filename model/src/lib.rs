@@ -17,6 +17,7 @@ pub mod config;
 pub mod error;
 pub mod flow;
 pub mod plan;
+pub mod preprocess;
 pub mod transformer;
 
 pub use config::{CodecConfig, WorldFlyConfig};

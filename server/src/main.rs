@@ -4,12 +4,8 @@ use clap::Parser;
 use worldfly_server::{init_logging, start, ServerArgs};
 
 fn main() -> anyhow::Result<()> {
-    // candle's CPU matmul re-reads /proc/cpuinfo on every call unless the
-    // thread count is given; set it before any thread exists.
-    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
-        let n = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
-        std::env::set_var("RAYON_NUM_THREADS", n.to_string());
-    }
+    // Before any thread exists: it sets an environment variable.
+    worldfly_model::preprocess::pin_cpu_threads();
     tokio::runtime::Builder::new_multi_thread().enable_all().build()?.block_on(serve())
 }
 

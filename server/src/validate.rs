@@ -3,6 +3,7 @@
 
 use image::RgbImage;
 use sha2::{Digest, Sha256};
+use worldfly_model::preprocess::resize_to_model;
 use worldfly_proto::v1::PlanRequest;
 
 use crate::{error::PlanError, frames::decode_frame};
@@ -48,16 +49,6 @@ pub fn default_seed(episode_id: &str, step: u32) -> u64 {
     let mut bytes = [0u8; 8];
     bytes.copy_from_slice(&digest[..8]);
     u64::from_le_bytes(bytes)
-}
-
-/// Resize to the model's resolution with a triangle (bilinear) filter. The
-/// trainer must preprocess its frames with this same function.
-pub fn resize_to_model(image: RgbImage, width: u32, height: u32) -> RgbImage {
-    if image.dimensions() == (width, height) {
-        image
-    } else {
-        image::imageops::resize(&image, width, height, image::imageops::FilterType::Triangle)
-    }
 }
 
 pub fn validate(request: PlanRequest, limits: &Limits) -> Result<PlanJob, PlanError> {

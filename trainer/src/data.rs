@@ -23,7 +23,7 @@
 
 use std::path::{Path, PathBuf};
 
-use image::imageops::FilterType;
+use worldfly_model::preprocess::resize_to_model;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -318,23 +318,12 @@ impl Dataset {
     }
 }
 
-/// Resizes a decoded frame to the model resolution with exactly the call the
-/// server makes (`worldfly_server::validate::resize_to_model`):
-/// `image::imageops::resize(.., FilterType::Triangle)`, so training frames and
-/// served frames go through the same pixels. (The trainer does not depend on
-/// the server crate; keep the two in step.) A frame already at the size is
-/// returned unchanged.
-pub fn resize_to_model(img: &image::RgbImage, height: usize, width: usize) -> image::RgbImage {
-    if img.width() as usize == width && img.height() as usize == height {
-        return img.clone();
-    }
-    image::imageops::resize(img, width as u32, height as u32, FilterType::Triangle)
-}
-
-/// Decodes a PNG and resizes it to `height x width`: RGB bytes, row-major HWC.
+/// Decodes a PNG and resizes it to `height x width` with the model crate's
+/// [`resize_to_model`], the same function the server applies to request
+/// frames: RGB bytes, row-major HWC.
 pub fn load_frame(path: &Path, height: usize, width: usize) -> Result<Vec<u8>> {
     let img = image::open(path).map_err(|e| TrainerError::Image { path: path.to_path_buf(), reason: e.to_string() })?;
-    Ok(resize_to_model(&img.to_rgb8(), height, width).into_raw())
+    Ok(resize_to_model(img.to_rgb8(), width as u32, height as u32).into_raw())
 }
 
 /// HWC RGB bytes of `n` frames -> `[n, 3, H, W]` f32 in [0, 1].

@@ -282,12 +282,7 @@ fn bench(preset: &str, variant: &str, iters: usize, batch: usize) -> Result<()> 
 }
 
 fn main() -> Result<()> {
-    // candle re-derives its thread count on every matmul when RAYON_NUM_THREADS
-    // is unset (parsing /proc/cpuinfo each time); pin it once.
-    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
-        let n = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
-        std::env::set_var("RAYON_NUM_THREADS", n.to_string());
-    }
+    worldfly_model::preprocess::pin_cpu_threads();
     let cli = Cli::parse();
     match cli.cmd {
         Cmd::Params { preset, variant } => params(&preset, &variant),

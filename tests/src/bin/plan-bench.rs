@@ -19,12 +19,8 @@ fn percentile(sorted: &[f64], q: f64) -> f64 {
 }
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    // As worldfly-server's main does: candle's CPU matmul re-reads
-    // /proc/cpuinfo on every call unless the thread count is given.
-    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
-        let n = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
-        std::env::set_var("RAYON_NUM_THREADS", n.to_string());
-    }
+    // As worldfly-server's main does, before any thread exists.
+    worldfly_model::preprocess::pin_cpu_threads();
     tokio::runtime::Builder::new_multi_thread().enable_all().build()?.block_on(bench())
 }
 
