@@ -222,7 +222,10 @@ impl WorldFlyConfig {
             action_dim: worldfly_proto::action::ACTION_DIM,
             action_cache_size: 4,
             action_vote_decay: 0.2,
-            denoising_steps: 50,
+            // 10 Euler steps instead of the paper's 50: on 2 CPU cores a 50-step
+            // plan takes seconds; the sampler is a config value, so
+            // `--denoising-steps` (server, sim-client) can ask for more.
+            denoising_steps: 10,
             lambda_action: 1.0,
             action_normalizer: ActionNormalizer::from_table(),
             text,

@@ -37,7 +37,7 @@ struct Args {
     /// Stage outputs, latent caches, checkpoints and the log [default: <out>.work].
     #[arg(long)]
     work_dir: Option<PathBuf>,
-    /// Optimisation steps [preset: tiny 40, small 1500, paper 40000].
+    /// Optimisation steps [preset: tiny 40, small 600, paper 40000].
     #[arg(long)]
     steps: Option<u64>,
     /// Samples per step [preset: tiny 8, small 16, paper 128].
@@ -46,7 +46,7 @@ struct Args {
     /// Peak learning rate [preset: tiny 3e-3, small 5e-4, paper 3e-5].
     #[arg(long)]
     lr: Option<f64>,
-    /// Linear warm-up steps [preset: tiny 4, small 75, paper 1000].
+    /// Linear warm-up steps [preset: tiny 4, small 30, paper 1000].
     #[arg(long)]
     warmup_steps: Option<u64>,
     /// Floor of the cosine decay, as a fraction of the peak lr.
@@ -67,7 +67,7 @@ struct Args {
     /// cpu or cuda:N (cuda needs the `cuda` feature).
     #[arg(long, default_value = "cpu")]
     device: String,
-    /// Checkpoint every N steps (and at the end) [preset: tiny 10, small 100, paper 1000].
+    /// Checkpoint every N steps (and at the end) [preset: tiny 10, small 50, paper 1000].
     #[arg(long)]
     checkpoint_every: Option<u64>,
     /// Checkpoints kept.
@@ -76,7 +76,7 @@ struct Args {
     /// Log (JSONL + progress bar) every N steps [preset: tiny 1, small 10, paper 50].
     #[arg(long)]
     log_every: Option<u64>,
-    /// VAE fitting steps [preset: tiny 30, small 400].
+    /// VAE fitting steps [preset: tiny 30, small 250].
     #[arg(long)]
     vae_steps: Option<u64>,
     /// VAE batch size [preset: tiny 8, small 8].
