@@ -14,8 +14,12 @@
 //! - [`instructions`]: route -> English instruction (templates; optional LLM merge).
 //! - [`policy`], [`eval`], [`camera`]: the policy contract, reference policies, the evaluation loop.
 //! - [`datagen`], [`stats`]: OpenFly-format dataset export; split statistics and plots.
+//! - [`cli`]: the `sim-client` command line (in the library so tests can run it as a subprocess).
+//! - [`remote`], [`wire_eval`]: the gRPC planner client (retries, load sharing) and the
+//!   concurrent evaluation of a split against it (`--policy server`).
 
 pub mod camera;
+pub mod cli;
 pub mod city;
 pub mod citygen;
 pub mod pose;

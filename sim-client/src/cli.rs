@@ -1,0 +1,404 @@
+//! The `sim-client` command line: evaluate a policy on the Urban Canyon
+//! Traversal benchmark, export datasets, print statistics and benchmarks.
+//!
+//! It lives in the library (not in `main.rs`) so that the end-to-end tests can
+//! run the real CLI as a subprocess they can kill (`tests/src/bin/`), through
+//! [`main_with_args`].
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use crate::camera::MapCamera;
+use crate::episodes::{sample_candidate, Episode, Split};
+use crate::expert::{plan as expert_plan, DistanceField, ExpertParams};
+use crate::eval::{run_split, Camera, EvalConfig, EvalRun, DEFAULT_MAX_STEPS};
+use crate::llm::LlmClient;
+use crate::metrics::DEFAULT_SUCCESS_RADIUS;
+use crate::policy::{ExpertPolicy, Policy, RandomPolicy};
+use crate::render::{render_bench, CameraParams};
+use crate::splits::{Benchmark, CANONICAL_SEED};
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "sim-client",
+    version,
+    about = "Urban Canyon Traversal: evaluate a policy (default), export datasets, statistics, benchmarks",
+    args_conflicts_with_subcommands = true
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Option<Command>,
+    #[command(flatten)]
+    eval: EvalArgs,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Export a split in OpenFly's format with one PNG per step.
+    Datagen(DatagenArgs),
+    /// Trajectory-length and instruction statistics of a split (PNG plots + JSON).
+    Stats(StatsArgs),
+    /// Render frames per second at 224x224 and expert planning time per episode.
+    Bench(BenchArgs),
+}
+
+#[derive(Copy, Clone, Debug, PartialEq, Eq, ValueEnum)]
+enum PolicyKind {
+    /// Replays the A* demonstration (SR = SPL = 1 by construction).
+    Expert,
+    /// Uniform over the 10 primitives at every step (the paper's Random row).
+    Random,
+}
+
+#[derive(Copy, Clone, Debug, PartialEq, Eq, ValueEnum)]
+enum TestSplit {
+    Easy,
+    Hard,
+}
+
+#[derive(Args, Debug)]
+struct EvalArgs {
+    /// Test split to evaluate.
+    #[arg(long, value_enum, default_value = "easy")]
+    split: TestSplit,
+    /// Policy. Defaults to `expert` for now; the model server policy (`server`)
+    /// arrives with issue 7 and will then become the default.
+    #[arg(long, value_enum, default_value = "expert")]
+    policy: PolicyKind,
+    /// Evaluate only the first N episodes of the split.
+    #[arg(long)]
+    episodes: Option<usize>,
+    /// Episode seed (default: the canonical benchmark); the same maps and
+    /// intersection partition are used for every seed.
+    #[arg(long, default_value_t = CANONICAL_SEED)]
+    seed: u64,
+    /// Success radius in metres (WorldFly: 12; OpenFly/AerialVLN: 20).
+    #[arg(long, default_value_t = DEFAULT_SUCCESS_RADIUS)]
+    success_radius: f64,
+    /// Step cap per episode.
+    #[arg(long, default_value_t = DEFAULT_MAX_STEPS)]
+    max_steps: usize,
+    /// Write DIR/episodes.jsonl and DIR/summary.json.
+    #[arg(long, value_name = "DIR")]
+    out: Option<PathBuf>,
+    /// Skip episodes already recorded in DIR/episodes.jsonl.
+    #[arg(long, requires = "out")]
+    resume: bool,
+    /// Seed of the random policy.
+    #[arg(long, default_value_t = 0)]
+    policy_seed: u64,
+    #[command(flatten)]
+    llm: LlmArgs,
+}
+
+/// Optional LLM merging of the instruction phrases (the paper uses Qwen3-VL).
+#[derive(Args, Debug, Clone)]
+struct LlmArgs {
+    /// OpenAI-compatible chat endpoint (e.g. http://127.0.0.1:8000/v1) that merges
+    /// each route's phrases into the instruction; without it the templates are used.
+    #[arg(long, value_name = "URL", env = "WORLDFLY_LLM_ENDPOINT")]
+    llm_endpoint: Option<String>,
+    /// Model name sent to the endpoint.
+    #[arg(long, default_value = "qwen3-vl", env = "WORLDFLY_LLM_MODEL")]
+    llm_model: String,
+    /// On an endpoint error keep the template instruction (with a warning) instead of failing.
+    #[arg(long, requires = "llm_endpoint")]
+    llm_fallback: bool,
+}
+
+/// Replace template instructions by LLM-merged ones when an endpoint is given.
+fn apply_llm(episodes: &mut [Episode], llm: &LlmArgs) -> Result<()> {
+    let Some(url) = &llm.llm_endpoint else { return Ok(()) };
+    let client = LlmClient::new(url, &llm.llm_model)?;
+    let bar = ProgressBar::new(episodes.len() as u64);
+    bar.set_message("merging instructions with the LLM");
+    let mut fallbacks = 0usize;
+    for e in episodes.iter_mut() {
+        match client.merge(&e.instruction_phrases) {
+            Ok(text) => e.instruction = text,
+            Err(err) if llm.llm_fallback => {
+                fallbacks += 1;
+                bar.println(format!("warning: episode {}: {err}; keeping the template instruction", e.id));
+            }
+            Err(err) => return Err(err).with_context(|| format!("merging the instruction of episode {}", e.id)),
+        }
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    if fallbacks > 0 {
+        eprintln!("warning: {fallbacks} of {} instructions kept their template text", episodes.len());
+    }
+    Ok(())
+}
+
+#[derive(Args, Debug)]
+struct DatagenArgs {
+    #[arg(long, value_enum)]
+    split: Split,
+    #[arg(long, value_name = "DIR")]
+    out: PathBuf,
+    #[arg(long, default_value_t = CANONICAL_SEED)]
+    seed: u64,
+    /// Only the first N episodes.
+    #[arg(long)]
+    episodes: Option<usize>,
+    /// Frame size in pixels (square).
+    #[arg(long, default_value_t = 224)]
+    size: u32,
+    #[command(flatten)]
+    llm: LlmArgs,
+}
+
+#[derive(Args, Debug)]
+struct StatsArgs {
+    #[arg(long, value_enum)]
+    split: Split,
+    #[arg(long, value_name = "DIR")]
+    out: PathBuf,
+    #[arg(long, default_value_t = CANONICAL_SEED)]
+    seed: u64,
+    #[command(flatten)]
+    llm: LlmArgs,
+}
+
+#[derive(Args, Debug)]
+struct BenchArgs {
+    /// Frames to render in the timed loop.
+    #[arg(long, default_value_t = 500)]
+    frames: usize,
+    /// Episodes to plan for the expert timing.
+    #[arg(long, default_value_t = 50)]
+    episodes: usize,
+    /// Override the expert's heuristic weight (weighted A*), to measure its effect.
+    #[arg(long)]
+    heuristic_weight: Option<f64>,
+    /// Also re-plan each episode with plain A* (weight 1) and report the route-length gap.
+    #[arg(long)]
+    optimality_gap: bool,
+}
+
+/// Run the CLI on `args` (the program name first, as `std::env::args_os()`).
+pub fn main_with_args<I, T>(args: I) -> Result<()>
+where
+    I: IntoIterator<Item = T>,
+    T: Into<std::ffi::OsString> + Clone,
+{
+    let cli = Cli::parse_from(args);
+    match cli.command {
+        None => evaluate(cli.eval),
+        Some(Command::Datagen(a)) => datagen(a),
+        Some(Command::Stats(a)) => stats(a),
+        Some(Command::Bench(a)) => bench(a),
+    }
+}
+
+fn load_benchmark() -> Result<Benchmark> {
+    let t = Instant::now();
+    let b = Benchmark::canonical().context("building the benchmark maps and intersection partition")?;
+    eprintln!(
+        "benchmark: {} maps, {} train/easy intersections, {} hard intersections ({:.1} s)",
+        b.contexts.len(),
+        b.train_intersections.len(),
+        b.hard_intersections.len(),
+        t.elapsed().as_secs_f64()
+    );
+    Ok(b)
+}
+
+/// Where generated splits are cached: `WORLDFLY_CACHE_DIR`, else
+/// `$XDG_CACHE_HOME/worldfly-rs/splits`, else `$HOME/.cache/worldfly-rs/splits`;
+/// `WORLDFLY_CACHE_DIR=off` disables the cache.
+fn cache_dir() -> Option<PathBuf> {
+    match std::env::var_os("WORLDFLY_CACHE_DIR") {
+        Some(v) if v == "off" => None,
+        Some(v) => Some(PathBuf::from(v)),
+        None => std::env::var_os("XDG_CACHE_HOME")
+            .map(PathBuf::from)
+            .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache")))
+            .map(|c| c.join("worldfly-rs").join("splits")),
+    }
+}
+
+fn split_episodes(bench: &Benchmark, split: Split, seed: u64, limit: Option<usize>) -> Result<Vec<Episode>> {
+    let t = Instant::now();
+    let count = Benchmark::default_count(split);
+    let bar = ProgressBar::new(count as u64);
+    bar.set_style(
+        ProgressStyle::with_template("generating {msg}: {bar:40} {pos}/{len} episodes [{elapsed_precise} < {eta}]")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    bar.set_message(split.name());
+    let on_progress = |done: usize, _: usize| bar.set_position(done as u64);
+    let mut eps = match cache_dir() {
+        Some(dir) => bench.generate_cached(split, seed, count, &dir, &on_progress),
+        None => bench.generate_with_progress(split, seed, count, &on_progress),
+    }
+    .with_context(|| format!("generating split {split}"))?;
+    bar.finish_and_clear();
+    if let Some(n) = limit {
+        eps.truncate(n);
+    }
+    eprintln!("split {split}: {} episodes (seed {seed}, {:.1} s)", eps.len(), t.elapsed().as_secs_f64());
+    Ok(eps)
+}
+
+fn evaluate(args: EvalArgs) -> Result<()> {
+    // Written as a negation on purpose: NaN must be refused too.
+    #[allow(clippy::neg_cmp_op_on_partial_ord)]
+    if !(args.success_radius > 0.0) {
+        bail!("--success-radius must be positive, got {}", args.success_radius);
+    }
+    if args.max_steps == 0 {
+        bail!("--max-steps must be at least 1");
+    }
+    let split = match args.split {
+        TestSplit::Easy => Split::Easy,
+        TestSplit::Hard => Split::Hard,
+    };
+    let bench = load_benchmark()?;
+    let mut episodes = split_episodes(&bench, split, args.seed, args.episodes)?;
+    apply_llm(&mut episodes, &args.llm)?;
+    let mut policy: Box<dyn Policy> = match args.policy {
+        PolicyKind::Expert => Box::new(ExpertPolicy::default()),
+        PolicyKind::Random => Box::new(RandomPolicy::new(args.policy_seed)),
+    };
+    let cameras: Vec<(String, MapCamera)> = if policy.needs_frames() {
+        bench.contexts.iter().map(|c| (c.map.name.clone(), MapCamera::new(&c.map, CameraParams::default()))).collect()
+    } else {
+        Vec::new()
+    };
+    let world = |e: &Episode| {
+        let ctx = bench.context(&e.map)?;
+        let cam = cameras.iter().find(|(n, _)| *n == e.map).map(|(_, c)| c as &dyn Camera);
+        Some((ctx.kinematics(), cam))
+    };
+    let bar = ProgressBar::new(episodes.len() as u64);
+    bar.set_style(
+        ProgressStyle::with_template("{bar:40} {pos}/{len} episodes  {msg}  [{elapsed_precise} < {eta}]")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let successes = std::sync::atomic::AtomicUsize::new(0);
+    let progress = |done: usize, _total: usize, r: &crate::metrics::EpisodeRecord| {
+        if r.success {
+            successes.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        }
+        let s = successes.load(std::sync::atomic::Ordering::Relaxed);
+        bar.set_position(done as u64);
+        bar.set_message(format!("SR {:.1}%", 100.0 * s as f64 / done.max(1) as f64));
+    };
+    let run = EvalRun {
+        split: split.name(),
+        config: EvalConfig { max_steps: args.max_steps, success_radius: args.success_radius },
+        out_dir: args.out.as_deref(),
+        resume: args.resume,
+        progress: Some(&progress),
+    };
+    let summary = run_split(&run, policy.as_mut(), &episodes, &world)?;
+    bar.finish_and_clear();
+    println!("{}", summary.table());
+    if let Some(dir) = &args.out {
+        println!("wrote {} and {}", dir.join("episodes.jsonl").display(), dir.join("summary.json").display());
+    }
+    Ok(())
+}
+
+fn datagen(args: DatagenArgs) -> Result<()> {
+    let bench = load_benchmark()?;
+    let mut episodes = split_episodes(&bench, args.split, args.seed, args.episodes)?;
+    apply_llm(&mut episodes, &args.llm)?;
+    let camera = CameraParams { width: args.size, height: args.size, ..CameraParams::default() };
+    let bar = ProgressBar::new(episodes.len() as u64);
+    bar.set_style(
+        ProgressStyle::with_template("{bar:40} {pos}/{len} episodes [{elapsed_precise} < {eta}]")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let t = Instant::now();
+    let index = crate::datagen::export(&bench, args.split, &episodes, &args.out, &camera, &|| bar.inc(1))?;
+    bar.finish_and_clear();
+    let frames: usize = episodes.iter().map(|e| e.expert_actions.len()).sum();
+    println!(
+        "wrote {} episodes, {} frames to {} in {:.1} s (index {})",
+        episodes.len(),
+        frames,
+        args.out.display(),
+        t.elapsed().as_secs_f64(),
+        index.display()
+    );
+    Ok(())
+}
+
+fn stats(args: StatsArgs) -> Result<()> {
+    let bench = load_benchmark()?;
+    let mut episodes = split_episodes(&bench, args.split, args.seed, None)?;
+    apply_llm(&mut episodes, &args.llm)?;
+    let report = crate::stats::write_stats(&episodes, args.split, &args.out)?;
+    println!("{}", serde_json::to_string_pretty(&report.headline())?);
+    println!("wrote plots and stats.json to {}", args.out.display());
+    Ok(())
+}
+
+fn bench(args: BenchArgs) -> Result<()> {
+    let mut bench = load_benchmark()?;
+    if let Some(w) = args.heuristic_weight {
+        bench.expert.heuristic_weight = w;
+    }
+    let cam = CameraParams::default();
+    let map = &bench.contexts[0].map;
+    let r = render_bench(map, &cam, args.frames);
+    println!(
+        "render: {} frames at {}x{} in {:.2} s = {:.0} frames/s ({} threads; setup {:.2} s)",
+        r.frames, r.width, r.height, r.seconds, r.fps, r.threads, r.setup_seconds
+    );
+    // Expert: plan candidates of the easy split until `episodes` are accepted.
+    let pool = bench.split_intersections(Split::Easy);
+    let (mut plan_ms, mut total_ms, mut expansions, mut lengths) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut gaps: Vec<f64> = Vec::new();
+    let mut i = 0u64;
+    while plan_ms.len() < args.episodes && i < 20 * args.episodes as u64 + 100 {
+        let inter = &bench.intersections[pool[i as usize % pool.len()]];
+        let ctx = &bench.contexts[inter.map_index];
+        let t = Instant::now();
+        if let Some((episode, plan)) = sample_candidate(ctx, Split::Easy, 7, i, inter.id, inter.node, &bench.sampling, &bench.expert) {
+            total_ms.push(t.elapsed().as_secs_f64() * 1e3);
+            if args.optimality_gap {
+                let field = DistanceField::to_goal(&ctx.free, [episode.goal[0], episode.goal[1]]);
+                let exact = ExpertParams { heuristic_weight: 1.0, ..bench.expert };
+                if let Ok(best) = expert_plan(&ctx.kinematics(), episode.start, episode.goal, Some(&field), &exact) {
+                    gaps.push(plan.length / best.length - 1.0);
+                }
+            }
+            plan_ms.push(plan.planning_ms);
+            expansions.push(plan.expansions as f64);
+            lengths.push(plan.length);
+        }
+        i += 1;
+    }
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
+    let mut sorted = plan_ms.clone();
+    sorted.sort_by(f64::total_cmp);
+    let p95 = sorted.get(((sorted.len() as f64 * 0.95) as usize).min(sorted.len().saturating_sub(1))).copied().unwrap_or(0.0);
+    println!(
+        "expert: {} episodes (heuristic weight {}), A* {:.1} ms/episode mean ({:.1} ms p95, {:.0} expansions, route {:.1} m mean); with heuristic field and instruction {:.1} ms/episode",
+        plan_ms.len(),
+        bench.expert.heuristic_weight,
+        mean(&plan_ms),
+        p95,
+        mean(&expansions),
+        mean(&lengths),
+        mean(&total_ms)
+    );
+    if args.optimality_gap {
+        let worst = gaps.iter().copied().fold(0.0, f64::max);
+        println!(
+            "expert route length vs plain A* (weight 1) on the same episodes: +{:.2}% mean, +{:.2}% worst ({} episodes)",
+            100.0 * mean(&gaps),
+            100.0 * worst,
+            gaps.len()
+        );
+    }
+    Ok(())
+}
