@@ -14,6 +14,8 @@
 //! - [`instructions`]: route -> English instruction (templates; optional LLM merge).
 //! - [`policy`], [`eval`], [`camera`]: the policy contract, reference policies, the evaluation loop.
 //! - [`datagen`], [`stats`]: OpenFly-format dataset export; split statistics and plots.
+//! - [`voting`]: the paper's temporal action voting (action cache m, decay alpha).
+//! - [`imagination`]: PSNR / SSIM of imagined future frames against rendered ones.
 //! - [`cli`]: the `sim-client` command line (in the library so tests can run it as a subprocess).
 //! - [`remote`], [`wire_eval`]: the gRPC planner client (retries, load sharing) and the
 //!   concurrent evaluation of a split against it (`--policy server`).
@@ -38,3 +40,5 @@ pub mod skeleton;
 pub mod splits;
 pub mod stats;
 pub mod uav;
+pub mod imagination;
+pub mod voting;
