@@ -48,6 +48,8 @@ enum Command {
 
 #[derive(Copy, Clone, Debug, PartialEq, Eq, ValueEnum)]
 enum PolicyKind {
+    /// The model behind `worldfly-server` (`--server`), called over gRPC at every step.
+    Server,
     /// Replays the A* demonstration (SR = SPL = 1 by construction).
     Expert,
     /// Uniform over the 10 primitives at every step (the paper's Random row).
@@ -65,9 +67,8 @@ struct EvalArgs {
     /// Test split to evaluate.
     #[arg(long, value_enum, default_value = "easy")]
     split: TestSplit,
-    /// Policy. Defaults to `expert` for now; the model server policy (`server`)
-    /// arrives with issue 7 and will then become the default.
-    #[arg(long, value_enum, default_value = "expert")]
+    /// Policy: the served model (default) or a built-in reference policy.
+    #[arg(long, value_enum, default_value = "server")]
     policy: PolicyKind,
     /// Evaluate only the first N episodes of the split.
     #[arg(long)]
@@ -88,11 +89,61 @@ struct EvalArgs {
     /// Skip episodes already recorded in DIR/episodes.jsonl.
     #[arg(long, requires = "out")]
     resume: bool,
-    /// Seed of the random policy.
+    /// Seed of the random policy; with `--policy server`, mixed into the fixed
+    /// sampler seed of every Plan (derived from --seed, this, the episode id and
+    /// the step, so runs are reproducible and resumable).
     #[arg(long, default_value_t = 0)]
     policy_seed: u64,
     #[command(flatten)]
+    server: ServerPolicyArgs,
+    #[command(flatten)]
     llm: LlmArgs,
+}
+
+/// `--policy server`: where the model is served and how to call it.
+#[derive(Args, Debug, Clone)]
+struct ServerPolicyArgs {
+    /// Planner server(s), comma-separated plaintext http:// URLs; several share
+    /// the episodes (each episode goes to the least busy one) and must serve the
+    /// same model.
+    #[arg(long = "server", value_name = "URL[,URL...]", value_delimiter = ',', default_value = "http://127.0.0.1:50051", env = "WORLDFLY_SERVER")]
+    servers: Vec<String>,
+    /// API key, sent as `authorization: Bearer <key>`.
+    #[arg(long, env = "WORLDFLY_API_KEY", hide_env_values = true)]
+    api_key: Option<String>,
+    /// Episodes in flight at once, each with its own simulator instance.
+    #[arg(long, default_value_t = 8)]
+    concurrency: usize,
+    /// Euler steps of the sampler per Plan (default: the server's).
+    #[arg(long)]
+    denoising_steps: Option<u32>,
+    /// Deadline of one Plan or Info call, seconds.
+    #[arg(long, default_value_t = 60.0)]
+    plan_timeout: f64,
+    /// Retries of a call failing with UNAVAILABLE, RESOURCE_EXHAUSTED or a
+    /// connection error before the run fails (other codes fail at once).
+    #[arg(long, default_value_t = 8)]
+    retry_limit: u32,
+    /// First retry's wait, seconds; doubled at each retry.
+    #[arg(long, default_value_t = 0.25)]
+    retry_initial_backoff: f64,
+    /// Longest wait between two retries, seconds.
+    #[arg(long, default_value_t = 8.0)]
+    retry_max_backoff: f64,
+    /// Ask for the imagined future frames and score each (PSNR, SSIM) against
+    /// the frame rendered after executing the predicted actions.
+    #[arg(long)]
+    imagination_metrics: bool,
+    /// Execute chunks with the paper's temporal action voting instead of the
+    /// first action of the newest chunk.
+    #[arg(long)]
+    action_voting: bool,
+    /// Action cache m of --action-voting (chunks of the last m steps vote).
+    #[arg(long, default_value_t = crate::voting::PAPER_CACHE_SIZE)]
+    vote_cache: usize,
+    /// Decay alpha of --action-voting (a chunk from k steps ago weighs exp(-alpha k)).
+    #[arg(long, default_value_t = crate::voting::PAPER_DECAY)]
+    vote_decay: f64,
 }
 
 /// Optional LLM merging of the instruction phrases (the paper uses Qwen3-VL).
@@ -262,20 +313,6 @@ fn evaluate(args: EvalArgs) -> Result<()> {
     let bench = load_benchmark()?;
     let mut episodes = split_episodes(&bench, split, args.seed, args.episodes)?;
     apply_llm(&mut episodes, &args.llm)?;
-    let mut policy: Box<dyn Policy> = match args.policy {
-        PolicyKind::Expert => Box::new(ExpertPolicy::default()),
-        PolicyKind::Random => Box::new(RandomPolicy::new(args.policy_seed)),
-    };
-    let cameras: Vec<(String, MapCamera)> = if policy.needs_frames() {
-        bench.contexts.iter().map(|c| (c.map.name.clone(), MapCamera::new(&c.map, CameraParams::default()))).collect()
-    } else {
-        Vec::new()
-    };
-    let world = |e: &Episode| {
-        let ctx = bench.context(&e.map)?;
-        let cam = cameras.iter().find(|(n, _)| *n == e.map).map(|(_, c)| c as &dyn Camera);
-        Some((ctx.kinematics(), cam))
-    };
     let bar = ProgressBar::new(episodes.len() as u64);
     bar.set_style(
         ProgressStyle::with_template("{bar:40} {pos}/{len} episodes  {msg}  [{elapsed_precise} < {eta}]")
@@ -290,20 +327,117 @@ fn evaluate(args: EvalArgs) -> Result<()> {
         bar.set_position(done as u64);
         bar.set_message(format!("SR {:.1}%", 100.0 * s as f64 / done.max(1) as f64));
     };
-    let run = EvalRun {
-        split: split.name(),
-        config: EvalConfig { max_steps: args.max_steps, success_radius: args.success_radius },
-        out_dir: args.out.as_deref(),
-        resume: args.resume,
-        progress: Some(&progress),
+    let summary = if args.policy == PolicyKind::Server {
+        evaluate_remote(&args, &bench, split, &episodes, &bar, &progress)?
+    } else {
+        let mut policy: Box<dyn Policy> = if args.policy == PolicyKind::Expert {
+            Box::new(ExpertPolicy::default())
+        } else {
+            Box::new(RandomPolicy::new(args.policy_seed))
+        };
+        let cameras: Vec<(String, MapCamera)> = if policy.needs_frames() { map_cameras(&bench) } else { Vec::new() };
+        let world = |e: &Episode| {
+            let ctx = bench.context(&e.map)?;
+            let cam = cameras.iter().find(|(n, _)| *n == e.map).map(|(_, c)| c as &dyn Camera);
+            Some((ctx.kinematics(), cam))
+        };
+        let run = EvalRun {
+            split: split.name(),
+            config: EvalConfig { max_steps: args.max_steps, success_radius: args.success_radius },
+            out_dir: args.out.as_deref(),
+            resume: args.resume,
+            progress: Some(&progress),
+        };
+        run_split(&run, policy.as_mut(), &episodes, &world)?
     };
-    let summary = run_split(&run, policy.as_mut(), &episodes, &world)?;
     bar.finish_and_clear();
     println!("{}", summary.table());
     if let Some(dir) = &args.out {
         println!("wrote {} and {}", dir.join("episodes.jsonl").display(), dir.join("summary.json").display());
     }
     Ok(())
+}
+
+/// One first-person camera per benchmark map (224x224, the default intrinsics).
+fn map_cameras(bench: &Benchmark) -> Vec<(String, MapCamera)> {
+    bench.contexts.iter().map(|c| (c.map.name.clone(), MapCamera::new(&c.map, CameraParams::default()))).collect()
+}
+
+/// `--policy server`: check the servers' Info, then evaluate with
+/// `--concurrency` episodes in flight (see [`crate::wire_eval`]).
+fn evaluate_remote(
+    args: &EvalArgs,
+    bench: &Benchmark,
+    split: Split,
+    episodes: &[Episode],
+    bar: &ProgressBar,
+    progress: &crate::eval::ProgressFn<'_>,
+) -> Result<crate::metrics::Summary> {
+    use crate::remote::{RetryPolicy, ServerPool};
+    use crate::wire_eval::{check_servers, run_split_remote, WireRun, WireSettings};
+    let a = &args.server;
+    if a.concurrency == 0 {
+        bail!("--concurrency must be at least 1");
+    }
+    let seconds = |name: &str, v: f64| -> Result<std::time::Duration> {
+        std::time::Duration::try_from_secs_f64(v).map_err(|_| anyhow::anyhow!("{name} must be a non-negative number of seconds, got {v}"))
+    };
+    let timeout = seconds("--plan-timeout", a.plan_timeout)?;
+    if timeout.is_zero() {
+        bail!("--plan-timeout must be positive");
+    }
+    let retry = RetryPolicy {
+        limit: a.retry_limit,
+        initial: seconds("--retry-initial-backoff", a.retry_initial_backoff)?,
+        max: seconds("--retry-max-backoff", a.retry_max_backoff)?,
+    };
+    let voting = if a.action_voting {
+        let v = crate::voting::ActionVoter::try_new(a.vote_cache, a.vote_decay).context("--vote-cache / --vote-decay")?;
+        Some((v.cache_size(), v.decay()))
+    } else {
+        None
+    };
+    let settings = WireSettings {
+        config: EvalConfig { max_steps: args.max_steps, success_radius: args.success_radius },
+        concurrency: a.concurrency,
+        seed: crate::episodes::stream_seed(args.seed, 0x7365_7276, args.policy_seed), // "serv"
+        denoising_steps: a.denoising_steps,
+        imagination: a.imagination_metrics,
+        voting,
+    };
+    // Two runtime threads are plenty: they only move bytes; the episode
+    // workers (rendering) are plain threads.
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().context("starting the async runtime")?;
+    let _enter = rt.enter();
+    let pool = ServerPool::new(&a.servers, a.api_key.as_deref(), retry, timeout)?;
+    let (info, model) = rt.block_on(check_servers(&pool, &settings))?;
+    eprintln!(
+        "server {}: model {} (sha256 {}..., preset {}, variant {}, device {}, server {}), {} denoising steps, {} episodes in flight{}{}",
+        pool.urls().join(","),
+        model.model_id,
+        model.model_sha256.get(..12).unwrap_or(&model.model_sha256),
+        model.preset,
+        model.variant,
+        model.device,
+        info.server_version,
+        model.denoising_steps,
+        a.concurrency,
+        if a.imagination_metrics { ", imagination metrics" } else { "" },
+        voting.map(|(m, alpha)| format!(", action voting m={m} alpha={alpha}")).unwrap_or_default(),
+    );
+    let cameras = map_cameras(bench);
+    let world = |e: &Episode| {
+        let ctx = bench.context(&e.map)?;
+        let cam = cameras.iter().find(|(n, _)| *n == e.map).map(|(_, c)| c as &dyn Camera)?;
+        Some((ctx.kinematics(), cam))
+    };
+    let policy = format!("server:{}", model.model_id);
+    let run = WireRun { split: split.name(), policy: &policy, out_dir: args.out.as_deref(), resume: args.resume, progress: Some(progress) };
+    let result = run_split_remote(rt.handle(), &pool, &model, &run, &settings, episodes, &world);
+    if result.is_err() {
+        bar.abandon();
+    }
+    Ok(result?)
 }
 
 fn datagen(args: DatagenArgs) -> Result<()> {

@@ -25,7 +25,7 @@ use image::RgbImage;
 use worldfly_proto::action::{decode_action, Primitive};
 
 use crate::episodes::Episode;
-use crate::metrics::{EndedBy, EpisodeRecord, Summary, DEFAULT_SUCCESS_RADIUS};
+use crate::metrics::{EndedBy, EpisodeRecord, ModelInfo, Summary, DEFAULT_SUCCESS_RADIUS};
 use crate::policy::{ActionChunk, Observation, Policy, PolicyError, HISTORY_FRAMES};
 use crate::pose::Pose;
 use crate::uav::{Kinematics, StepOutcome};
@@ -253,26 +253,13 @@ pub fn run_split<'w>(
     episodes: &[Episode],
     world: &WorldFn<'w>,
 ) -> Result<Summary, EvalError> {
-    let mut records: Vec<EpisodeRecord> = Vec::new();
-    let mut writer: Option<(PathBuf, File)> = None;
-    if let Some(dir) = run.out_dir {
-        std::fs::create_dir_all(dir).map_err(io(dir))?;
-        let path = dir.join("episodes.jsonl");
-        if run.resume {
-            records = read_records(&path)?;
-            // Rewrite without a torn tail, so appends start on a clean line.
-            let mut f = File::create(&path).map_err(io(&path))?;
-            for r in &records {
-                let line = serde_json::to_string(r).map_err(|e| EvalError::Parse { path: path.clone(), line: 0, source: e })?;
-                writeln!(f, "{line}").map_err(io(&path))?;
-            }
-            f.sync_data().map_err(io(&path))?;
-        } else {
-            File::create(&path).map_err(io(&path))?;
+    let (mut file, mut records) = match run.out_dir {
+        Some(dir) => {
+            let (f, r) = RecordFile::open(dir, run.resume)?;
+            (Some(f), r)
         }
-        let f = OpenOptions::new().append(true).open(&path).map_err(io(&path))?;
-        writer = Some((path, f));
-    }
+        None => (None, Vec::new()),
+    };
     let done: HashSet<String> = records.iter().map(|r| r.id.clone()).collect();
     let total = episodes.len();
     for episode in episodes {
@@ -282,11 +269,8 @@ pub fn run_split<'w>(
         let (kin, camera) =
             world(episode).ok_or_else(|| EvalError::UnknownMap { episode: episode.id.clone(), map: episode.map.clone() })?;
         let record = run_episode(policy, episode, kin, camera, run.config)?;
-        if let Some((path, f)) = writer.as_mut() {
-            let line = serde_json::to_string(&record).map_err(|e| EvalError::Parse { path: path.clone(), line: 0, source: e })?;
-            writeln!(f, "{line}").map_err(io(path))?;
-            f.flush().map_err(io(path))?;
-            f.sync_data().map_err(io(path))?;
+        if let Some(f) = file.as_mut() {
+            f.append(&record)?;
         }
         records.push(record);
         if let Some(p) = run.progress {
@@ -304,10 +288,64 @@ pub fn run_split<'w>(
     }
 }
 
+/// `DIR/episodes.jsonl` open for appending: one line per finished episode,
+/// flushed and synced at once so a kill loses at most the episodes in flight.
+pub struct RecordFile {
+    path: PathBuf,
+    file: File,
+}
+
+impl RecordFile {
+    /// Create `dir` and its `episodes.jsonl`. With `resume` the records already
+    /// there are kept (and returned) and a torn last line is dropped;
+    /// otherwise the file starts empty.
+    pub fn open(dir: &Path, resume: bool) -> Result<(RecordFile, Vec<EpisodeRecord>), EvalError> {
+        std::fs::create_dir_all(dir).map_err(io(dir))?;
+        let path = dir.join("episodes.jsonl");
+        let mut records = Vec::new();
+        if resume {
+            records = read_records(&path)?;
+            // Rewrite without a torn tail, so appends start on a clean line.
+            let mut f = File::create(&path).map_err(io(&path))?;
+            for r in &records {
+                let line = serde_json::to_string(r).map_err(|e| EvalError::Parse { path: path.clone(), line: 0, source: e })?;
+                writeln!(f, "{line}").map_err(io(&path))?;
+            }
+            f.sync_data().map_err(io(&path))?;
+        } else {
+            File::create(&path).map_err(io(&path))?;
+        }
+        let file = OpenOptions::new().append(true).open(&path).map_err(io(&path))?;
+        Ok((RecordFile { path, file }, records))
+    }
+
+    /// Append one record as a line, flushed and synced before returning.
+    pub fn append(&mut self, record: &EpisodeRecord) -> Result<(), EvalError> {
+        let path = &self.path;
+        let line = serde_json::to_string(record).map_err(|e| EvalError::Parse { path: path.clone(), line: 0, source: e })?;
+        writeln!(self.file, "{line}").map_err(io(path))?;
+        self.file.flush().map_err(io(path))?;
+        self.file.sync_data().map_err(io(path))
+    }
+}
+
 /// Recompute `DIR/summary.json` from `DIR/episodes.jsonl`.
 pub fn write_summary(dir: &Path, split: &str, policy: &str, success_radius: f64) -> Result<Summary, EvalError> {
+    write_summary_with(dir, split, policy, success_radius, None)
+}
+
+/// [`write_summary`], also recording the served model (run metadata that
+/// `episodes.jsonl` does not hold).
+pub fn write_summary_with(
+    dir: &Path,
+    split: &str,
+    policy: &str,
+    success_radius: f64,
+    model: Option<&ModelInfo>,
+) -> Result<Summary, EvalError> {
     let records = read_records(&dir.join("episodes.jsonl"))?;
-    let summary = Summary::from_records(split, policy, success_radius, &records);
+    let mut summary = Summary::from_records(split, policy, success_radius, &records);
+    summary.model = model.cloned();
     let path = dir.join("summary.json");
     let text = serde_json::to_string_pretty(&summary).map_err(|e| EvalError::Parse { path: path.clone(), line: 0, source: e })?;
     let tmp = dir.join("summary.json.tmp");

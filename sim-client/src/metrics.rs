@@ -17,6 +17,8 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::imagination::QualityMean;
+
 /// Success radius of the WorldFly paper (OpenFly and AerialVLN use 20 m).
 pub const DEFAULT_SUCCESS_RADIUS: f64 = 12.0;
 
@@ -148,6 +150,41 @@ pub struct EpisodeRecord {
     /// nDTW against the expert's path, when the reference was given.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub ndtw: Option<f64>,
+    /// Quality of the imagined future frames over the episode
+    /// (`--imagination-metrics`): means over its compared frames, as the
+    /// paper's video-quality table aggregates per trajectory. Absent in older
+    /// files and other runs.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub imagination: Option<QualityMean>,
+}
+
+/// The episodes' imagination [`QualityMean`]s averaged over the trajectories that
+/// carry at least one compared frame.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ImaginationSummary {
+    pub psnr: f64,
+    pub ssim: f64,
+    /// Trajectories with at least one compared frame.
+    pub episodes: usize,
+    /// Imagined frames compared in all.
+    pub frames: usize,
+}
+
+/// The model behind a `server:<model_id>` policy, as its server's Info
+/// described it (run metadata: it cannot be recomputed from `episodes.jsonl`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelInfo {
+    pub model_id: String,
+    pub model_sha256: String,
+    pub preset: String,
+    pub variant: String,
+    pub device: String,
+    pub server_version: String,
+    /// Euler steps the run asked for (the server's default when not given).
+    pub denoising_steps: u32,
+    /// `[cache m, decay alpha]` when `--action-voting` executed the chunks.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub action_voting: Option<(usize, f64)>,
 }
 
 impl EpisodeRecord {
@@ -176,6 +213,7 @@ impl EpisodeRecord {
             goal,
             positions,
             ndtw: None,
+            imagination: None,
         }
     }
 
@@ -276,11 +314,22 @@ pub struct Summary {
     pub ndtw: Option<f64>,
     pub ended_by: EndedByCounts,
     pub by_length: ByLength,
+    /// Imagined-frame quality, over the episodes that carry a score.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub imagination: Option<ImaginationSummary>,
+    /// The served model, for `server:` policies.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub model: Option<ModelInfo>,
 }
 
 impl Summary {
-    /// Aggregate recorded episodes.
+    /// Aggregate recorded episodes. The result does not depend on the order of
+    /// `records` (concurrent runs finish episodes out of order): floating-point
+    /// sums are taken in episode-id order.
     pub fn from_records(split: &str, policy: &str, success_radius: f64, records: &[EpisodeRecord]) -> Self {
+        let mut sorted: Vec<EpisodeRecord> = records.to_vec();
+        sorted.sort_by(|a, b| a.id.cmp(&b.id));
+        let records = &sorted[..];
         let mut ended_by = EndedByCounts::default();
         for r in records {
             ended_by.add(r.ended_by);
@@ -309,6 +358,16 @@ impl Summary {
                 medium: GroupMetrics::of(&medium),
                 long: GroupMetrics::of(&long),
             },
+            imagination: {
+                let v: Vec<&QualityMean> = records.iter().filter_map(|r| r.imagination.as_ref()).filter(|i| i.frames > 0).collect();
+                (!v.is_empty()).then(|| ImaginationSummary {
+                    psnr: mean(v.iter().map(|i| i.psnr_db)),
+                    ssim: mean(v.iter().map(|i| i.ssim)),
+                    episodes: v.len(),
+                    frames: v.iter().map(|i| i.frames).sum(),
+                })
+            },
+            model: None,
         }
     }
 
@@ -336,6 +395,24 @@ impl Summary {
         ));
         if let Some(n) = self.ndtw {
             s.push_str(&format!("nDTW (%) {:.1}\n", 100.0 * n));
+        }
+        if let Some(i) = &self.imagination {
+            s.push_str(&format!(
+                "imagination: PSNR {:.2} dB, SSIM {:.4} (per-trajectory means over {} episodes, {} frames)\n",
+                i.psnr, i.ssim, i.episodes, i.frames
+            ));
+        }
+        if let Some(m) = &self.model {
+            s.push_str(&format!(
+                "model {} ({} {}, {}, server {}, {} denoising steps{})\n",
+                m.model_id,
+                m.preset,
+                m.variant,
+                m.device,
+                m.server_version,
+                m.denoising_steps,
+                m.action_voting.map(|(c, d)| format!(", action voting m={c} alpha={d}")).unwrap_or_default()
+            ));
         }
         s.push_str("length   episodes   NE (m)   SR (%)  SPL (%)\n");
         for (name, g) in [("short", &self.by_length.short), ("medium", &self.by_length.medium), ("long", &self.by_length.long)] {
@@ -464,6 +541,40 @@ mod tests {
         assert_eq!(s.by_length.long.episodes, 2);
         assert_eq!(s.by_length.long.sr, 0.0);
         assert!(s.table().contains("SR (%)"));
+    }
+
+    #[test]
+    fn the_summary_does_not_depend_on_the_order_episodes_finished_in() {
+        // Values whose float sums differ with the order of addition.
+        let mut records: Vec<EpisodeRecord> = (0..7)
+            .map(|k| {
+                let mut r = rec(&format!("e{k}"), 10.0 + k as f64 * 7.3, k % 2 == 0, EndedBy::Stop);
+                r.ne = 0.1 + 1e-7 * k as f64 + 1e3 * (k % 3) as f64;
+                r.spl = 1.0 / (k + 3) as f64;
+                r
+            })
+            .collect();
+        let a = Summary::from_records("easy", "p", 12.0, &records);
+        records.reverse();
+        records.swap(1, 4);
+        let b = Summary::from_records("easy", "p", 12.0, &records);
+        assert_eq!(serde_json::to_string(&a).unwrap(), serde_json::to_string(&b).unwrap());
+    }
+
+    #[test]
+    fn old_records_without_imagination_still_load_and_summaries_average_per_trajectory() {
+        let mut r = rec("e0", 30.0, true, EndedBy::Stop);
+        let line = serde_json::to_string(&r).unwrap();
+        assert!(!line.contains("imagination"));
+        let back: EpisodeRecord = serde_json::from_str(&line).unwrap();
+        assert_eq!(back.imagination, None);
+        r.imagination = Some(QualityMean { frames: 3, psnr_db: 12.0, ssim: 0.5 });
+        let mut other = rec("e1", 30.0, true, EndedBy::Stop);
+        other.imagination = Some(QualityMean { frames: 1, psnr_db: 20.0, ssim: 0.1 });
+        let none = rec("e2", 30.0, true, EndedBy::Stop);
+        let s = Summary::from_records("easy", "p", 12.0, &[r, other, none]);
+        assert_eq!(s.imagination, Some(ImaginationSummary { psnr: 16.0, ssim: 0.3, episodes: 2, frames: 4 }));
+        assert!(s.table().contains("PSNR 16.00 dB"));
     }
 
     #[test]

@@ -117,7 +117,8 @@ impl RandomPolicy {
     }
 }
 
-fn id_hash(id: &str) -> u64 {
+/// A stable 64-bit hash of an episode id, for per-episode seeds.
+pub fn id_hash(id: &str) -> u64 {
     // FNV-1a: stable across platforms and Rust versions (unlike DefaultHasher).
     id.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3))
 }

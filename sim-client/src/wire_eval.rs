@@ -1,0 +1,469 @@
+//! `--policy server`: evaluate a split against `worldfly-server` over gRPC,
+//! several episodes in flight.
+//!
+//! Each episode runs on a worker thread with its own [`EpisodeRunner`]
+//! (rendering is CPU work, so it belongs on a thread, not on the async
+//! runtime) and awaits the server between steps through the runtime's
+//! [`Handle`]. The main thread is the only writer of `episodes.jsonl`: it
+//! appends and syncs each finished episode as it arrives and recomputes
+//! `summary.json` from the file, which [`Summary::from_records`] makes
+//! independent of the (out of) order episodes finish in.
+//!
+//! Reproducibility: every Plan carries a fixed seed derived from the run's
+//! seeds, the episode id and the step ([`plan_seed`]), so an episode gives the
+//! same trajectory whichever worker or server runs it, and whether or not
+//! the run was interrupted and resumed.
+//!
+//! On a fatal error (a server that stays away, an INVALID_ARGUMENT) the
+//! workers stop at their next step, the episodes in flight are not recorded
+//! (`--resume` redoes them), the finished ones are already on disk, and the
+//! error is returned.
+
+use std::collections::HashSet;
+use std::path::Path;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::mpsc;
+
+use image::RgbImage;
+use tokio::runtime::Handle;
+use worldfly_proto::action::{decode_action, Primitive, ACTION_DIM};
+use worldfly_proto::v1::{Frame, FrameEncoding, InfoResponse, PlanOptions, PlanRequest, PlanResponse};
+
+use crate::episodes::{stream_seed, Episode};
+use crate::eval::{write_summary_with, Camera, EpisodeRunner, EvalConfig, EvalError, ProgressFn, RecordFile};
+use crate::imagination::{try_compare, QualityMean};
+use crate::metrics::{EpisodeRecord, ModelInfo, Summary};
+use crate::policy::{id_hash, ActionChunk, CHUNK_LEN, HISTORY_FRAMES};
+use crate::pose::Pose;
+use crate::remote::{check_info, check_same_model, RemoteError, Requirements, ServerPool};
+use crate::uav::{Kinematics, StepOutcome};
+use crate::voting::ActionVoter;
+
+/// How the server policy plays an episode.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct WireSettings {
+    pub config: EvalConfig,
+    /// Episodes in flight (worker threads).
+    pub concurrency: usize,
+    /// Base of the per-step sampler seeds ([`plan_seed`]).
+    pub seed: u64,
+    /// `PlanOptions.denoising_steps`; `None`: the server's default.
+    pub denoising_steps: Option<u32>,
+    /// Ask for the imagined frames and score them (`--imagination-metrics`).
+    pub imagination: bool,
+    /// `(cache m, decay alpha)` of temporal action voting; `None`: execute the
+    /// first action of each chunk.
+    pub voting: Option<(usize, f64)>,
+}
+
+/// The kinematics and camera of an episode's map (`None`: unknown map).
+/// `Sync` because the worker threads share it.
+pub type SyncWorldFn<'w> = dyn Fn(&Episode) -> Option<(Kinematics<'w>, &'w dyn Camera)> + Sync + 'w;
+
+#[derive(Debug, thiserror::Error)]
+pub enum WireError {
+    #[error(transparent)]
+    Remote(#[from] RemoteError),
+    #[error(transparent)]
+    Eval(#[from] EvalError),
+    #[error("server {server}: episode {episode} step {step}: {problem}")]
+    Protocol { server: String, episode: String, step: usize, problem: String },
+    #[error("episode {episode}: no map named {map:?}")]
+    UnknownMap { episode: String, map: String },
+    #[error("--resume: {0}")]
+    Resume(String),
+}
+
+/// The seed of the Plan at `step` of `episode_id`: a splitmix stream of the
+/// run's seed, so it is the same for every worker, server and resumption.
+pub fn plan_seed(seed: u64, episode_id: &str, step: usize) -> u64 {
+    const TAG: u64 = 0x706c_616e; // "plan"
+    stream_seed(stream_seed(seed, TAG, id_hash(episode_id)), TAG, step as u64)
+}
+
+/// What the simulator's protocol needs from the model.
+pub fn requirements(settings: &WireSettings) -> Requirements {
+    Requirements {
+        history_length: HISTORY_FRAMES as u32,
+        chunk_length: CHUNK_LEN as u32,
+        future_frames: settings.imagination,
+        denoising_steps: settings.denoising_steps,
+    }
+}
+
+/// Ask every server for Info, refuse incompatible ones, and describe the model.
+pub async fn check_servers(pool: &ServerPool, settings: &WireSettings) -> Result<(InfoResponse, ModelInfo), RemoteError> {
+    let infos = pool.info_all().await?;
+    let need = requirements(settings);
+    for (url, info) in &infos {
+        check_info(url, info, &need)?;
+    }
+    check_same_model(&infos)?;
+    let info = infos.into_iter().next().map(|(_, i)| i).unwrap_or_default();
+    let model = ModelInfo {
+        model_id: info.model_id.clone(),
+        model_sha256: info.model_sha256.clone(),
+        preset: info.preset.clone(),
+        variant: info.variant.clone(),
+        device: info.device.clone(),
+        server_version: info.server_version.clone(),
+        denoising_steps: settings.denoising_steps.unwrap_or(info.default_denoising_steps),
+        action_voting: settings.voting,
+    };
+    Ok((info, model))
+}
+
+/// Where to write and what to call the run.
+pub struct WireRun<'a> {
+    pub split: &'a str,
+    /// `server:<model_id>` by convention.
+    pub policy: &'a str,
+    pub out_dir: Option<&'a Path>,
+    pub resume: bool,
+    pub progress: Option<&'a ProgressFn<'a>>,
+}
+
+/// A resumed directory must have been recorded with the same model and
+/// settings, or its summary would mix two different policies.
+fn check_resumable(dir: &Path, run: &WireRun<'_>, model: &ModelInfo) -> Result<(), WireError> {
+    let path = dir.join("summary.json");
+    let Ok(text) = std::fs::read_to_string(&path) else { return Ok(()) };
+    let old: Summary = serde_json::from_str(&text)
+        .map_err(|e| WireError::Resume(format!("{}: {e}; remove it or use another --out", path.display())))?;
+    if old.policy != run.policy || old.split != run.split {
+        return Err(WireError::Resume(format!(
+            "{} holds split {} with policy {}, not split {} with policy {}; use another --out",
+            dir.display(),
+            old.split,
+            old.policy,
+            run.split,
+            run.policy
+        )));
+    }
+    if let Some(m) = &old.model {
+        if m.model_sha256 != model.model_sha256 || m.denoising_steps != model.denoising_steps || m.action_voting != model.action_voting {
+            return Err(WireError::Resume(format!(
+                "{} was recorded with model sha256 {}, {} denoising steps, voting {:?}; this run has sha256 {}, {} steps, voting {:?}; use another --out",
+                dir.display(),
+                m.model_sha256,
+                m.denoising_steps,
+                m.action_voting,
+                model.model_sha256,
+                model.denoising_steps,
+                model.action_voting
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// Evaluate `episodes` against the pool. Returns the summary over every
+/// recorded episode (with `resume`, the earlier ones too).
+#[allow(clippy::too_many_arguments)]
+pub fn run_split_remote(
+    rt: &Handle,
+    pool: &ServerPool,
+    model: &ModelInfo,
+    run: &WireRun<'_>,
+    settings: &WireSettings,
+    episodes: &[Episode],
+    world: &SyncWorldFn<'_>,
+) -> Result<Summary, WireError> {
+    let radius = settings.config.success_radius;
+    let (mut file, mut records) = match run.out_dir {
+        Some(dir) => {
+            if run.resume {
+                check_resumable(dir, run, model)?;
+            }
+            let (f, r) = RecordFile::open(dir, run.resume)?;
+            (Some(f), r)
+        }
+        None => (None, Vec::new()),
+    };
+    let done: HashSet<String> = records.iter().map(|r| r.id.clone()).collect();
+    let todo: Vec<&Episode> = episodes.iter().filter(|e| !done.contains(&e.id)).collect();
+    // Unknown maps are a setup error: refuse before the first Plan.
+    for e in &todo {
+        if world(e).is_none() {
+            return Err(WireError::UnknownMap { episode: e.id.clone(), map: e.map.clone() });
+        }
+    }
+    let summarise = |records: &[EpisodeRecord]| -> Result<Summary, WireError> {
+        Ok(match run.out_dir {
+            Some(dir) => write_summary_with(dir, run.split, run.policy, radius, Some(model))?,
+            None => {
+                let mut s = Summary::from_records(run.split, run.policy, radius, records);
+                s.model = Some(model.clone());
+                s
+            }
+        })
+    };
+    let next = AtomicUsize::new(0);
+    let abort = AtomicBool::new(false);
+    let mut failure: Option<WireError> = None;
+    let total = episodes.len();
+    std::thread::scope(|scope| {
+        let (tx, rx) = mpsc::channel::<Result<Option<EpisodeRecord>, WireError>>();
+        for _ in 0..settings.concurrency.clamp(1, todo.len().max(1)) {
+            let tx = tx.clone();
+            let (todo, next, abort) = (&todo, &next, &abort);
+            scope.spawn(move || loop {
+                if abort.load(Ordering::Relaxed) {
+                    break;
+                }
+                let Some(episode) = todo.get(next.fetch_add(1, Ordering::Relaxed)) else { break };
+                let result = match world(episode) {
+                    Some((kin, camera)) => play_episode(rt, pool, settings, episode, kin, camera, abort),
+                    None => Err(WireError::UnknownMap { episode: episode.id.clone(), map: episode.map.clone() }),
+                };
+                let failed = result.is_err();
+                if tx.send(result).is_err() || failed {
+                    break;
+                }
+            });
+        }
+        drop(tx);
+        for message in rx {
+            let record = match message {
+                Ok(Some(r)) => r,
+                Ok(None) => continue,
+                Err(e) => {
+                    abort.store(true, Ordering::Relaxed);
+                    failure.get_or_insert(e);
+                    continue;
+                }
+            };
+            let written = match file.as_mut() {
+                Some(f) => f.append(&record).map_err(WireError::from),
+                None => Ok(()),
+            };
+            if let Err(e) = written {
+                abort.store(true, Ordering::Relaxed);
+                failure.get_or_insert(e);
+                continue;
+            }
+            records.push(record);
+            if let Some(p) = run.progress {
+                if let Some(last) = records.last() {
+                    p(records.len(), total, last);
+                }
+            }
+            if run.out_dir.is_some() {
+                if let Err(e) = summarise(&records) {
+                    abort.store(true, Ordering::Relaxed);
+                    failure.get_or_insert(e);
+                }
+            }
+        }
+    });
+    // The summary of what was finished is on disk before any error is reported.
+    let summary = summarise(&records)?;
+    match failure {
+        Some(e) => Err(e),
+        None => Ok(summary),
+    }
+}
+
+/// One episode, step by step against the server. `Ok(None)`: abandoned
+/// because another worker failed.
+fn play_episode(
+    rt: &Handle,
+    pool: &ServerPool,
+    settings: &WireSettings,
+    episode: &Episode,
+    kin: Kinematics<'_>,
+    camera: &dyn Camera,
+    abort: &AtomicBool,
+) -> Result<Option<EpisodeRecord>, WireError> {
+    let mut runner = EpisodeRunner::new(episode, kin, Some(camera), settings.config);
+    let mut voter = settings.voting.map(|(m, alpha)| ActionVoter::new(m, alpha));
+    let mut lease = pool.lease();
+    let mut scores: Vec<(f64, f64)> = Vec::new();
+    while runner.ended_by().is_none() {
+        if abort.load(Ordering::Relaxed) {
+            return Ok(None);
+        }
+        let step = runner.steps();
+        let request = PlanRequest {
+            instruction: episode.instruction.clone(),
+            frames: runner.frames().iter().map(|f| rgb8_frame(f)).collect(),
+            options: Some(PlanOptions {
+                denoising_steps: settings.denoising_steps,
+                return_future_frames: settings.imagination,
+                seed: Some(plan_seed(settings.seed, &episode.id, step)),
+            }),
+            episode_id: episode.id.clone(),
+            step: u32::try_from(step).unwrap_or(u32::MAX),
+        };
+        let response = rt.block_on(pool.plan(&mut lease, &request))?;
+        let protocol = |problem: String| WireError::Protocol { server: lease.url().to_string(), episode: episode.id.clone(), step, problem };
+        let vectors = chunk_vectors(&response, CHUNK_LEN).map_err(protocol)?;
+        if settings.imagination {
+            imagination_step(&response, &vectors, runner.pose(), kin, camera, &mut scores).map_err(protocol)?;
+        }
+        let chunk = match voter.as_mut() {
+            // No valid vote at all: an empty chunk, which ends as invalid_action.
+            Some(v) => ActionChunk::Primitives(v.vote_vectors(&vectors).into_iter().collect()),
+            None => ActionChunk::Vectors(vectors),
+        };
+        runner.apply(&chunk);
+    }
+    let mut record = runner.record();
+    if settings.imagination {
+        record.imagination = Some(QualityMean::of(&scores));
+    }
+    Ok(Some(record))
+}
+
+/// A simulator frame as raw RGB8 (no encode cost; 147 KiB at 224x224).
+pub fn rgb8_frame(img: &RgbImage) -> Frame {
+    Frame { width: img.width(), height: img.height(), encoding: FrameEncoding::Rgb8 as i32, data: img.as_raw().clone() }
+}
+
+/// The response's action vectors, checked against the protocol.
+fn chunk_vectors(response: &PlanResponse, chunk: usize) -> Result<Vec<[f32; ACTION_DIM]>, String> {
+    if response.actions.len() != chunk {
+        return Err(format!("PlanResponse.actions has {} entries, expected the chunk length {chunk}", response.actions.len()));
+    }
+    response
+        .actions
+        .iter()
+        .enumerate()
+        .map(|(k, a)| {
+            <[f32; ACTION_DIM]>::try_from(a.vector.as_slice()).map_err(|_| {
+                format!("PlanResponse.actions[{k}].vector has {} components, expected {ACTION_DIM}", a.vector.len())
+            })
+        })
+        .collect()
+}
+
+/// Decode a wire frame to RGB8, checking its stated size.
+pub fn frame_to_rgb(frame: &Frame) -> Result<RgbImage, String> {
+    let img = match FrameEncoding::try_from(frame.encoding) {
+        Ok(FrameEncoding::Rgb8) => RgbImage::from_raw(frame.width, frame.height, frame.data.clone())
+            .ok_or_else(|| format!("{} bytes of RGB8 for {}x{}", frame.data.len(), frame.width, frame.height))?,
+        Ok(FrameEncoding::Png) => image::load_from_memory_with_format(&frame.data, image::ImageFormat::Png)
+            .map_err(|e| format!("PNG: {e}"))?
+            .to_rgb8(),
+        Ok(FrameEncoding::Jpeg) => image::load_from_memory_with_format(&frame.data, image::ImageFormat::Jpeg)
+            .map_err(|e| format!("JPEG: {e}"))?
+            .to_rgb8(),
+        _ => return Err(format!("unsupported encoding {}", frame.encoding)),
+    };
+    if img.dimensions() != (frame.width, frame.height) {
+        return Err(format!("decodes to {}x{} but says {}x{}", img.width(), img.height(), frame.width, frame.height));
+    }
+    Ok(img)
+}
+
+/// Score the imagined frames of one step: frame k (1-based) against the frame
+/// rendered after executing the predicted actions 1..k from `pose` (a
+/// counterfactual rollout with the episode's kinematics and camera that does
+/// not touch the episode). The rollout stops at a predicted Stop, an invalid
+/// vector or a collision: there is no real frame to compare beyond.
+fn imagination_step(
+    response: &PlanResponse,
+    vectors: &[[f32; ACTION_DIM]],
+    mut pose: Pose,
+    kin: Kinematics<'_>,
+    camera: &dyn Camera,
+    scores: &mut Vec<(f64, f64)>,
+) -> Result<(), String> {
+    if response.future_frames.len() != vectors.len() {
+        return Err(format!(
+            "PlanResponse.future_frames has {} frames, expected {} (return_future_frames was set)",
+            response.future_frames.len(),
+            vectors.len()
+        ));
+    }
+    for (k, (v, frame)) in vectors.iter().zip(&response.future_frames).enumerate() {
+        let d = decode_action(v);
+        if !d.valid || d.primitive == Primitive::Stop {
+            break;
+        }
+        let StepOutcome::Moved(next) = kin.step(pose, d.primitive) else { break };
+        let imagined = frame_to_rgb(frame).map_err(|e| format!("PlanResponse.future_frames[{k}]: {e}"))?;
+        let rendered = camera.render(&next);
+        let score = try_compare(&imagined, &rendered).map_err(|e| format!("PlanResponse.future_frames[{k}]: {e}"))?;
+        scores.push(score);
+        pose = next;
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use worldfly_proto::v1::Action;
+
+    #[test]
+    fn plan_seeds_are_fixed_and_distinct() {
+        assert_eq!(plan_seed(0, "easy-0001", 3), plan_seed(0, "easy-0001", 3));
+        let all: HashSet<u64> = ["easy-0000", "easy-0001"]
+            .iter()
+            .flat_map(|id| (0..50).flat_map(move |s| [plan_seed(0, id, s), plan_seed(1, id, s)]))
+            .collect();
+        assert_eq!(all.len(), 200);
+    }
+
+    fn response(vectors: &[Vec<f32>]) -> PlanResponse {
+        PlanResponse {
+            actions: vectors.iter().map(|v| Action { vector: v.clone(), primitive: 0, valid: true }).collect(),
+            ..PlanResponse::default()
+        }
+    }
+
+    #[test]
+    fn chunks_of_the_wrong_shape_name_the_field() {
+        let v = Primitive::Forward3m.centred_vector().to_vec();
+        assert_eq!(chunk_vectors(&response(&vec![v.clone(); 4]), 4).unwrap().len(), 4);
+        let e = chunk_vectors(&response(&vec![v.clone(); 3]), 4).unwrap_err();
+        assert!(e.contains("PlanResponse.actions has 3"), "{e}");
+        let e = chunk_vectors(&response(&[v.clone(), v.clone(), vec![1.0; 7], v]), 4).unwrap_err();
+        assert!(e.contains("actions[2].vector has 7"), "{e}");
+    }
+
+    #[test]
+    fn frames_round_trip_and_bad_ones_are_named() {
+        let img = RgbImage::from_fn(5, 4, |x, y| image::Rgb([x as u8 * 40, y as u8 * 50, 7]));
+        let f = rgb8_frame(&img);
+        assert_eq!(frame_to_rgb(&f).unwrap(), img);
+        let mut png = Vec::new();
+        img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png).unwrap();
+        let p = Frame { encoding: FrameEncoding::Png as i32, data: png, ..f.clone() };
+        assert_eq!(frame_to_rgb(&p).unwrap(), img);
+        assert!(frame_to_rgb(&Frame { width: 6, ..p.clone() }).unwrap_err().contains("says 6x4"));
+        assert!(frame_to_rgb(&Frame { data: vec![1, 2], ..f.clone() }).is_err());
+        assert!(frame_to_rgb(&Frame { encoding: 0, ..f }).unwrap_err().contains("encoding"));
+    }
+
+    /// A camera whose frame is a flat colour given by the x position.
+    struct XCamera;
+    impl Camera for XCamera {
+        fn render(&self, pose: &Pose) -> RgbImage {
+            RgbImage::from_pixel(16, 16, image::Rgb([pose.position[0] as u8, 0, 0]))
+        }
+    }
+
+    #[test]
+    fn imagination_compares_along_the_predicted_rollout_and_stops_at_stop() {
+        let world = crate::uav::testworld::Boxes(vec![]);
+        let kin = Kinematics::new(&world, 1.0);
+        let start = Pose::new([0.0, 0.0, 10.0], 0.0);
+        let fwd = Primitive::Forward3m.centred_vector();
+        let stop = Primitive::Stop.centred_vector();
+        // Imagined frames: exactly what the camera renders at x = 3, then a
+        // wrong one at x = 6 (rendered 6, imagined 200), then beyond a Stop.
+        let frames: Vec<Frame> =
+            [3u8, 200, 9, 12].iter().map(|&x| rgb8_frame(&RgbImage::from_pixel(16, 16, image::Rgb([x, 0, 0])))).collect();
+        let vectors = vec![fwd, fwd, stop, fwd];
+        let resp = PlanResponse { future_frames: frames, ..response(&vectors.iter().map(|v| v.to_vec()).collect::<Vec<_>>()) };
+        let mut scores = Vec::new();
+        imagination_step(&resp, &vectors, start, kin, &XCamera, &mut scores).unwrap();
+        assert_eq!(scores.len(), 2, "the rollout stops at the predicted Stop");
+        assert_eq!(scores[0].0, crate::imagination::PSNR_CAP_DB);
+        assert!(scores[1].0 < 20.0, "{:?}", scores[1]);
+        let short = PlanResponse { future_frames: vec![], ..resp };
+        assert!(imagination_step(&short, &vectors, start, kin, &XCamera, &mut scores).unwrap_err().contains("future_frames has 0"));
+    }
+}
