@@ -44,6 +44,9 @@ enum Command {
     Stats(StatsArgs),
     /// Render frames per second at 224x224 and expert planning time per episode.
     Bench(BenchArgs),
+    /// Regenerate the report folder (maps, chart, report.md) of a finished run
+    /// from its episodes.jsonl and summary.json.
+    Report(ReportArgs),
 }
 
 #[derive(Copy, Clone, Debug, PartialEq, Eq, ValueEnum)]
@@ -89,6 +92,11 @@ struct EvalArgs {
     /// Skip episodes already recorded in DIR/episodes.jsonl.
     #[arg(long, requires = "out")]
     resume: bool,
+    /// Also store each episode's first-person frames (and, with
+    /// --imagination-metrics, the imagined frames beside the real ones) as PNG
+    /// sheets under DIR/frames/.
+    #[arg(long, requires = "out")]
+    save_frames: bool,
     /// Seed of the random policy; with `--policy server`, mixed into the fixed
     /// sampler seed of every Plan (derived from --seed, this, the episode id and
     /// the step, so runs are reproducible and resumable).
@@ -217,6 +225,18 @@ struct StatsArgs {
 }
 
 #[derive(Args, Debug)]
+struct ReportArgs {
+    /// The run's --out folder (with episodes.jsonl and summary.json); the
+    /// report goes to DIR/report/.
+    #[arg(long, value_name = "DIR")]
+    run: PathBuf,
+    /// The run's --seed: the split is regenerated to draw the expert paths
+    /// (a wrong seed is detected and refused).
+    #[arg(long, default_value_t = CANONICAL_SEED)]
+    seed: u64,
+}
+
+#[derive(Args, Debug)]
 struct BenchArgs {
     /// Frames to render in the timed loop.
     #[arg(long, default_value_t = 500)]
@@ -244,6 +264,7 @@ where
         Some(Command::Datagen(a)) => datagen(a),
         Some(Command::Stats(a)) => stats(a),
         Some(Command::Bench(a)) => bench(a),
+        Some(Command::Report(a)) => report(a),
     }
 }
 
@@ -335,6 +356,13 @@ fn evaluate(args: EvalArgs) -> Result<()> {
         } else {
             Box::new(RandomPolicy::new(args.policy_seed))
         };
+        let frames_dir = args.out.as_ref().filter(|_| args.save_frames).map(|d| d.join(crate::frames_out::FRAMES_DIR));
+        let mut recorder: Option<crate::frames_out::FrameRecorder> = None;
+        // The recorder asks for frames, so cameras get built for it below.
+        let policy: &mut dyn Policy = match frames_dir {
+            Some(d) => recorder.insert(crate::frames_out::FrameRecorder::new(policy, d)),
+            None => policy.as_mut(),
+        };
         let cameras: Vec<(String, MapCamera)> = if policy.needs_frames() { map_cameras(&bench) } else { Vec::new() };
         let world = |e: &Episode| {
             let ctx = bench.context(&e.map)?;
@@ -348,13 +376,38 @@ fn evaluate(args: EvalArgs) -> Result<()> {
             resume: args.resume,
             progress: Some(&progress),
         };
-        run_split(&run, policy.as_mut(), &episodes, &world)?
+        let summary = run_split(&run, policy, &episodes, &world)?;
+        if let Some(r) = recorder.as_mut() {
+            r.finish().context("--save-frames: writing the last episode's frames")?;
+        }
+        summary
     };
     bar.finish_and_clear();
     println!("{}", summary.table());
     if let Some(dir) = &args.out {
         println!("wrote {} and {}", dir.join("episodes.jsonl").display(), dir.join("summary.json").display());
+        let maps: Vec<&crate::city::CityMap> = bench.contexts.iter().map(|c| &c.map).collect();
+        let md = crate::report::write_run_report(dir, &episodes, &maps)
+            .with_context(|| format!("writing the report of {} (the run's files are complete)", dir.display()))?;
+        println!("report: {}", md.display());
     }
+    Ok(())
+}
+
+/// `sim-client report --run DIR`: the report of a finished run, from its files.
+fn report(args: ReportArgs) -> Result<()> {
+    let split_name = crate::report::run_split_name(&args.run)?;
+    let split = match split_name.as_str() {
+        "easy" => Split::Easy,
+        "hard" => Split::Hard,
+        "train" => Split::Train,
+        other => bail!("{}: summary.json field split: unknown split {other:?} (expected easy, hard or train)", args.run.display()),
+    };
+    let bench = load_benchmark()?;
+    let episodes = split_episodes(&bench, split, args.seed, None)?;
+    let maps: Vec<&crate::city::CityMap> = bench.contexts.iter().map(|c| &c.map).collect();
+    let md = crate::report::write_run_report(&args.run, &episodes, &maps)?;
+    println!("report: {}", md.display());
     Ok(())
 }
 

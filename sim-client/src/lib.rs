@@ -16,6 +16,7 @@
 //! - [`datagen`], [`stats`]: OpenFly-format dataset export; split statistics and plots.
 //! - [`voting`]: the paper's temporal action voting (action cache m, decay alpha).
 //! - [`imagination`]: PSNR / SSIM of imagined future frames against rendered ones.
+//! - [`report`], [`frames_out`]: the report folder of a run (maps, chart, report.md); `--save-frames` sheets.
 //! - [`cli`]: the `sim-client` command line (in the library so tests can run it as a subprocess).
 //! - [`remote`], [`wire_eval`]: the gRPC planner client (retries, load sharing) and the
 //!   concurrent evaluation of a split against it (`--policy server`).
@@ -43,4 +44,6 @@ pub mod stats;
 pub mod uav;
 pub mod wire_eval;
 pub mod imagination;
+pub mod report;
+pub mod frames_out;
 pub mod voting;
