@@ -240,7 +240,15 @@ impl ServerPool {
             match call(*index).await {
                 Ok(resp) => return Ok(resp.into_inner()),
                 Err(status) if is_transient(&status) && retry < self.retry.limit => {
-                    tracing::warn!(server, rpc, code = ?status.code(), message = status.message(), retry, "transient error, retrying");
+                    if retry == 0 {
+                        // Said once per call, so a restarting server is visible without flooding.
+                        eprintln!(
+                            "server {server}: {rpc} failed with {:?} ({}); retrying with backoff (at most {} times)",
+                            status.code(),
+                            status.message(),
+                            self.retry.limit
+                        );
+                    }
                     tokio::time::sleep(self.retry.delay(retry)).await;
                     retry += 1;
                     if rotate {
