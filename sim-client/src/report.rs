@@ -517,6 +517,11 @@ mod tests {
         let summary = run_split(&run, &mut ExpertPolicy::default(), &eps, &world).unwrap();
         assert_eq!(summary.episodes, 2);
         let map_refs: Vec<&CityMap> = b.contexts.iter().map(|c| &c.map).collect();
+        // --save-frames output for the first episode only: only it gets frame links.
+        let mut frames = crate::frames_out::EpisodeFrames::new(eps[0].id.clone());
+        frames.push_observation(0, &image::RgbImage::new(8, 6));
+        frames.push_imagined(0, &[image::RgbImage::new(4, 3)], &[]);
+        frames.write(&run_dir.path().join(crate::frames_out::FRAMES_DIR)).unwrap();
         let md_path = write_run_report(run_dir.path(), &eps, &map_refs).unwrap();
         assert_eq!(md_path, run_dir.path().join("report").join(REPORT_MD));
         let md = std::fs::read_to_string(&md_path).unwrap();
@@ -524,11 +529,14 @@ mod tests {
         assert!(md.contains("| 100.0 |"), "the expert's SR: {md}");
         assert!(md.contains("Ended by: stop 2"));
         let targets = links(&md);
-        assert_eq!(targets.len(), 3, "the chart and two maps: {targets:?}");
+        assert_eq!(targets.len(), 5, "the chart, two maps, one FPV and one imagined sheet: {targets:?}");
+        assert!(targets.contains(&format!("../frames/{}-imagined.png", eps[0].id)), "{targets:?}");
         for t in targets {
             let file = md_path.parent().unwrap().join(&t);
             let img = image::open(&file).unwrap_or_else(|e| panic!("{t}: {e}"));
-            assert!(img.width() > 300 && img.height() > 300, "{t}");
+            if !t.starts_with("../frames/") {
+                assert!(img.width() > 300 && img.height() > 300, "{t}");
+            }
         }
         // The same report from the files again is byte-identical (deterministic drawing).
         let again = std::fs::read(run_dir.path().join("report").join(MAPS_DIR).join(format!("{}.png", eps[0].id))).unwrap();

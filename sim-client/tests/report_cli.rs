@@ -1,0 +1,46 @@
+//! The report and `--save-frames` through the real command line: an expert run
+//! on two TEST-EASY episodes writes the report folder and the frame sheets, and
+//! `sim-client report --run DIR` regenerates the same report from the files.
+
+use std::path::Path;
+
+fn run(args: &[&str]) {
+    let mut full = vec!["sim-client"];
+    full.extend_from_slice(args);
+    worldfly_sim::cli::main_with_args(full).unwrap_or_else(|e| panic!("sim-client {args:?}: {e:#}"));
+}
+
+/// Every `](target)` of a markdown text.
+fn links(md: &str) -> Vec<String> {
+    md.split("](").skip(1).filter_map(|rest| rest.split(')').next()).map(str::to_string).collect()
+}
+
+fn read(p: &Path) -> Vec<u8> {
+    std::fs::read(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()))
+}
+
+#[test]
+fn an_expert_run_writes_the_report_and_frames_and_report_regenerates_it() {
+    let out = tempfile::tempdir().unwrap();
+    let dir = out.path().to_str().unwrap();
+    run(&["--split", "easy", "--policy", "expert", "--episodes", "2", "--out", dir, "--save-frames"]);
+    let md_path = out.path().join("report").join("report.md");
+    let md = String::from_utf8(read(&md_path)).unwrap();
+    let targets = links(&md);
+    // The chart, two maps and two FPV sheets (the expert has no imagination).
+    assert_eq!(targets.len(), 5, "{targets:?}");
+    for t in &targets {
+        let img = image::load_from_memory(&read(&md_path.parent().unwrap().join(t))).unwrap_or_else(|e| panic!("{t}: {e}"));
+        assert!(img.width() > 0 && img.height() > 0);
+    }
+    for id in ["easy-0000", "easy-0001"] {
+        assert!(out.path().join("frames").join(format!("{id}.json")).is_file(), "{id}");
+        assert!(md.contains(&format!("| {id} | success | stop |")), "{md}");
+    }
+    let map = out.path().join("report").join("maps").join("easy-0001.png");
+    let before = read(&map);
+    std::fs::remove_dir_all(out.path().join("report")).unwrap();
+    run(&["report", "--run", dir]);
+    assert_eq!(read(&md_path), md.as_bytes(), "report --run rewrites the same report.md");
+    assert_eq!(read(&map), before, "and the same maps");
+}
