@@ -29,7 +29,7 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use crate::codec::ConvVaeConfig;
+use crate::codec::{ConvVaeConfig, LtxVaeConfig};
 use crate::error::ModelError;
 use crate::flow::ActionNormalizer;
 use crate::text::T5Config;
@@ -42,15 +42,10 @@ pub enum CodecConfig {
     /// The small convolutional VAE of `codec::conv_vae` (tiny and small presets).
     #[serde(rename = "worldfly-conv-vae")]
     ConvVae(ConvVaeConfig),
-    /// The LTX-Video VAE of the paper (its port is its own issue; this crate
-    /// only knows its latent geometry, so a `paper` model cannot be loaded yet).
+    /// The LTX-Video VAE of the paper (`codec::ltx`), with diffusers'
+    /// `AutoencoderKLLTXVideo` config fields.
     #[serde(rename = "ltx-video-vae")]
-    LtxVideo {
-        /// 128 for LTX-Video.
-        latent_channels: usize,
-        /// 32 for LTX-Video (224 -> 7).
-        spatial_compression: usize,
-    },
+    LtxVideo(LtxVaeConfig),
 }
 
 impl CodecConfig {
@@ -61,9 +56,9 @@ impl CodecConfig {
                 let (h, w) = c.latent_size();
                 (c.latent_channels, h, w)
             }
-            CodecConfig::LtxVideo { latent_channels, spatial_compression } => {
-                let f = (*spatial_compression).max(1);
-                (*latent_channels, image_height / f, image_width / f)
+            CodecConfig::LtxVideo(c) => {
+                let f = c.spatial_compression().max(1);
+                (c.latent_channels, image_height / f, image_width / f)
             }
         }
     }
@@ -72,7 +67,7 @@ impl CodecConfig {
     pub fn name(&self) -> &'static str {
         match self {
             CodecConfig::ConvVae(_) => crate::codec::CONV_VAE_NAME,
-            CodecConfig::LtxVideo { .. } => "ltx-video-vae",
+            CodecConfig::LtxVideo(_) => crate::codec::LTX_VAE_NAME,
         }
     }
 }
@@ -239,7 +234,9 @@ impl WorldFlyConfig {
     /// coupling every 5.
     pub fn paper() -> Self {
         let text = T5Config::v1_1_xxl();
-        let codec = CodecConfig::LtxVideo { latent_channels: 128, spatial_compression: 32 };
+        // LTX-Video 0.9.1's VAE (the paper names no version; every 0.9.x VAE
+        // gives the same 128 x 7 x 7 latents, `LtxVaeConfig::version` has the others).
+        let codec = CodecConfig::LtxVideo(LtxVaeConfig::v0_9_1());
         Self {
             model_type: default_model_type(),
             preset: "paper".into(),
@@ -350,6 +347,16 @@ impl WorldFlyConfig {
                         "codec image_size {:?} differs from image_height x image_width {}x{}",
                         c.image_size, self.image_height, self.image_width
                     ),
+                ));
+            }
+        }
+        if let CodecConfig::LtxVideo(c) = &self.codec {
+            c.validate().map_err(|e| ModelError::config("codec", e))?;
+            let f = c.spatial_compression();
+            if self.image_height % f != 0 || self.image_width % f != 0 {
+                return Err(ModelError::config(
+                    "image_height",
+                    format!("{}x{} is not a multiple of the LTX VAE's {f}x compression", self.image_height, self.image_width),
                 ));
             }
         }

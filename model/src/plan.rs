@@ -25,7 +25,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use crate::checkpoint::{self, CONFIG_FILE, TEXT_PREFIX, TOKENIZER_FILE, TRANSFORMER_PREFIX};
-use crate::codec::{ConvVae, FrameCodec, CONV_VAE_PREFIX};
+use crate::codec::{ConvVae, FrameCodec, LtxVideoVae, CONV_VAE_PREFIX, LTX_VAE_PREFIX};
 use crate::config::{CodecConfig, WorldFlyConfig};
 use crate::error::ModelError;
 use crate::flow::{decode_actions, euler_sample, seeded_normal, PlannedAction};
@@ -194,9 +194,11 @@ impl WorldFly {
         let text_encoder = T5TextEncoder::new(&cfg.text, vb.pp(TEXT_PREFIX))?;
         let codec: Box<dyn FrameCodec> = match &cfg.codec {
             CodecConfig::ConvVae(c) => Box::new(ConvVae::new(c.clone(), vb.pp(CONV_VAE_PREFIX))?),
-            CodecConfig::LtxVideo { .. } => {
-                return Err(ModelError::config("codec", "the LTX-Video VAE is not ported yet (its own issue)"));
-            }
+            CodecConfig::LtxVideo(c) => Box::new(LtxVideoVae::new(
+                c.clone(),
+                (cfg.image_height, cfg.image_width),
+                vb.pp(LTX_VAE_PREFIX),
+            )?),
         };
         let transformer = DualBranchTransformer::new(&cfg.dual_branch(), vb.pp(TRANSFORMER_PREFIX))?;
         Ok(Self { cfg, tokenizer, text_encoder, codec, transformer, device: device.clone(), varmap: None })

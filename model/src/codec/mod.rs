@@ -7,11 +7,12 @@
 //! is frames, never time inside one sample.
 //!
 //! [`FrameCodec`] is the seam between the model and a concrete codec. Two
-//! implementations are planned:
+//! implementations:
 //!
 //! * [`ConvVae`] (`"worldfly-conv-vae"`): a small convolutional VAE the trainer
 //!   fits on simulator frames on a 2-core CPU (the `tiny` and `small` presets);
-//! * the LTX-Video VAE port (`"ltx-video-vae"`, issue 9) for the `paper` preset.
+//! * [`LtxVideoVae`] (`"ltx-video-vae"`): the LTX-Video VAE (diffusers
+//!   `AutoencoderKLLTXVideo`, 0.9.x layouts) on single frames, for the `paper` preset.
 //!
 //! Every codec returns the posterior *mean* (deterministic: the same frame
 //! always gives the same latent, so latents can be cached by content hash) and
@@ -20,12 +21,14 @@
 //! variance whatever codec produced them.
 
 pub mod conv_vae;
+pub mod ltx;
 pub mod metrics;
 
 pub use conv_vae::{
     ConvVae, ConvVaeConfig, ConvVaeConfigError, LatentStats, ReconLoss, VaeLoss, CONV_VAE_NAME,
     CONV_VAE_PREFIX,
 };
+pub use ltx::{LtxVaeConfig, LtxVideoVae, LTX_VAE_NAME, LTX_VAE_PREFIX};
 pub use metrics::{psnr, ssim};
 
 use candle_core::{Result, Tensor};
