@@ -1,0 +1,214 @@
+//! `--policy server`'s loop against a scripted Planner on loopback: the
+//! multi-step paths a random-weight model never reaches (its vectors match no
+//! action, so its episodes end after one Plan): history frames, per-step
+//! seeds, action voting, retries of RESOURCE_EXHAUSTED, the same summary at
+//! any concurrency, and INVALID_ARGUMENT failing at once after the finished
+//! episodes are written. The real server is exercised by
+//! `tests/tests/eval_over_wire.rs`.
+
+use std::collections::HashMap;
+use std::path::Path;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use image::RgbImage;
+use tokio_stream::wrappers::TcpListenerStream;
+use tonic::{Code, Request, Response, Status};
+use worldfly_proto::action::Primitive;
+use worldfly_proto::v1::planner_server::{Planner, PlannerServer};
+use worldfly_proto::v1::{Action, InfoRequest, InfoResponse, PlanRequest, PlanResponse};
+use worldfly_sim::episodes::{Episode, Split};
+use worldfly_sim::eval::{read_records, Camera, EvalConfig};
+use worldfly_sim::metrics::{EndedBy, ModelInfo};
+use worldfly_sim::pose::Pose;
+use worldfly_sim::remote::{RemoteError, RetryPolicy, ServerPool};
+use worldfly_sim::uav::{CollisionWorld, Kinematics};
+use worldfly_sim::wire_eval::{check_servers, plan_seed, run_split_remote, WireError, WireRun, WireSettings};
+
+/// Answers Forward 3 m (the whole chunk) at steps 0 and 1, then Stop; refuses
+/// the first `exhausted` calls with RESOURCE_EXHAUSTED and the step
+/// `invalid_at` with INVALID_ARGUMENT; logs (episode, step, seed, frames).
+#[derive(Default)]
+struct Scripted {
+    exhausted: AtomicUsize,
+    invalid_at: Option<(String, u32)>,
+    calls: Mutex<Vec<(String, u32, u64, usize)>>,
+}
+
+/// The served handle (the test keeps another to read the log).
+struct Shared(Arc<Scripted>);
+
+#[tonic::async_trait]
+impl Planner for Shared {
+    async fn plan(&self, request: Request<PlanRequest>) -> Result<Response<PlanResponse>, Status> {
+        let r = request.into_inner();
+        let seed = r.options.as_ref().and_then(|o| o.seed).unwrap_or(0);
+        self.0.calls.lock().unwrap().push((r.episode_id.clone(), r.step, seed, r.frames.len()));
+        if self.0.exhausted.fetch_update(Ordering::SeqCst, Ordering::SeqCst, |n| n.checked_sub(1)).is_ok() {
+            return Err(Status::resource_exhausted("queue full"));
+        }
+        if self.0.invalid_at.as_ref() == Some(&(r.episode_id.clone(), r.step)) {
+            return Err(Status::invalid_argument("frames[0].data: scripted refusal"));
+        }
+        let p = if r.step < 2 { Primitive::Forward3m } else { Primitive::Stop };
+        let action = Action { vector: p.centred_vector().to_vec(), primitive: p as i32, valid: true };
+        Ok(Response::new(PlanResponse { actions: vec![action; 4], model_id: "scripted".into(), ..PlanResponse::default() }))
+    }
+
+    async fn info(&self, _: Request<InfoRequest>) -> Result<Response<InfoResponse>, Status> {
+        Ok(Response::new(InfoResponse {
+            model_id: "scripted".into(),
+            model_sha256: "5".repeat(64),
+            preset: "none".into(),
+            variant: "scripted".into(),
+            history_length: 3,
+            chunk_length: 4,
+            default_denoising_steps: 4,
+            max_denoising_steps: 10,
+            device: "cpu".into(),
+            ..InfoResponse::default()
+        }))
+    }
+}
+
+async fn serve(planner: Arc<Scripted>) -> String {
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    tokio::spawn(
+        tonic::transport::Server::builder()
+            .add_service(PlannerServer::new(Shared(planner)))
+            .serve_with_incoming(TcpListenerStream::new(listener)),
+    );
+    format!("http://{addr}")
+}
+
+struct OpenSky;
+impl CollisionWorld for OpenSky {
+    fn segment_collides(&self, _: [f64; 3], _: [f64; 3], _: f64) -> bool {
+        false
+    }
+}
+
+/// Frames whose first pixel encodes the x position (so the history is visible).
+struct XCamera;
+impl Camera for XCamera {
+    fn render(&self, pose: &Pose) -> RgbImage {
+        RgbImage::from_pixel(4, 4, image::Rgb([pose.position[0] as u8, 0, 0]))
+    }
+}
+
+fn episodes(n: usize) -> Vec<Episode> {
+    (0..n)
+        .map(|k| Episode {
+            id: format!("easy-{k:05}"),
+            split: Split::Easy,
+            map: "open".into(),
+            intersection: 0,
+            candidate: k as u64,
+            start: Pose::new([0.0, 0.0, 10.0], 0.0),
+            goal: [6.0 + k as f64, 0.0, 10.0],
+            instruction: "Fly forward and stop.".into(),
+            instruction_phrases: vec![],
+            expert_actions: vec![Primitive::Forward6m, Primitive::Stop],
+            expert_length: 6.0,
+        })
+        .collect()
+}
+
+fn settings(concurrency: usize, voting: Option<(usize, f64)>) -> WireSettings {
+    WireSettings { config: EvalConfig::default(), concurrency, seed: 11, denoising_steps: None, imagination: false, voting }
+}
+
+const FAST: RetryPolicy = RetryPolicy { limit: 5, initial: Duration::from_millis(5), max: Duration::from_millis(20) };
+
+/// Connect, check Info, run the episodes into `out`, all off the async workers.
+async fn evaluate(url: &str, s: WireSettings, eps: Vec<Episode>, out: &Path) -> Result<(ModelInfo, String), WireError> {
+    let (url, out) = (url.to_string(), out.to_path_buf());
+    let handle = tokio::runtime::Handle::current();
+    tokio::task::spawn_blocking(move || {
+        let _enter = handle.enter();
+        let pool = ServerPool::new(&[url], None, FAST, Duration::from_secs(5))?;
+        let (_, model) = handle.block_on(check_servers(&pool, &s))?;
+        let world = OpenSky;
+        let world_fn = |_: &Episode| Some((Kinematics::new(&world, 1.0), &XCamera as &dyn Camera));
+        let run = WireRun { split: "easy", policy: "server:scripted", out_dir: Some(&out), resume: false, progress: None };
+        run_split_remote(&handle, &pool, &model, &run, &s, &eps, &world_fn)?;
+        Ok((model, std::fs::read_to_string(out.join("summary.json")).unwrap()))
+    })
+    .await
+    .unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn multi_step_episodes_are_reproducible_at_any_concurrency_and_retry_a_full_queue() {
+    let planner = Arc::new(Scripted { exhausted: AtomicUsize::new(3), ..Scripted::default() });
+    let url = serve(planner.clone()).await;
+    let dir = tempfile::tempdir().unwrap();
+    let (one, many) = (dir.path().join("one"), dir.path().join("many"));
+    let (model, serial) = evaluate(&url, settings(1, None), episodes(6), &one).await.unwrap();
+    assert_eq!((model.model_id.as_str(), model.denoising_steps), ("scripted", 4), "the server's default steps");
+    assert_eq!(planner.exhausted.load(Ordering::SeqCst), 0, "the RESOURCE_EXHAUSTED answers were retried");
+    let (_, concurrent) = evaluate(&url, settings(4, None), episodes(6), &many).await.unwrap();
+    assert_eq!(serial, concurrent, "summary.json must not depend on the order episodes finish in");
+
+    // Forward 3 m, Forward 3 m, Stop: 3 Plans per episode, steps 0..3, each
+    // with its fixed seed and always 3 history frames.
+    for r in read_records(&many.join("episodes.jsonl")).unwrap() {
+        assert_eq!((r.steps, r.ended_by), (3, EndedBy::Stop), "{}", r.id);
+        assert_eq!(r.positions, vec![[0.0, 0.0, 10.0], [3.0, 0.0, 10.0], [6.0, 0.0, 10.0]]);
+    }
+    let calls = planner.calls.lock().unwrap().clone();
+    let mut ok_steps: HashMap<String, Vec<u32>> = HashMap::new();
+    for (id, step, seed, frames) in &calls[3..] {
+        assert_eq!(*seed, plan_seed(11, id, *step as usize), "{id} step {step}");
+        assert_eq!(*frames, 3);
+        ok_steps.entry(id.clone()).or_default().push(*step);
+    }
+    assert_eq!(ok_steps.len(), 6);
+    assert!(ok_steps.values().all(|s| s.len() == 6), "two runs of steps 0, 1, 2: {ok_steps:?}");
+
+    // With temporal voting the older Forward chunks outvote the first Stop:
+    // step 2 executes Forward (weights e^-0.2 + e^-0.4 > 1), step 3 Stop.
+    let voted = dir.path().join("voted");
+    evaluate(&url, settings(2, Some((4, 0.2))), episodes(2), &voted).await.unwrap();
+    for r in read_records(&voted.join("episodes.jsonl")).unwrap() {
+        assert_eq!((r.steps, r.ended_by), (4, EndedBy::Stop), "{}", r.id);
+        assert_eq!(r.positions.last(), Some(&[9.0, 0.0, 10.0]));
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn invalid_argument_fails_at_once_after_the_finished_episodes_are_written() {
+    let planner = Arc::new(Scripted { invalid_at: Some(("easy-00003".into(), 1)), ..Scripted::default() });
+    let url = serve(planner.clone()).await;
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    let err = evaluate(&url, settings(1, None), episodes(6), &out).await.unwrap_err();
+    match &err {
+        WireError::Remote(RemoteError::Failed { code: Code::InvalidArgument, message, .. }) => {
+            assert!(message.contains("frames[0].data"), "{message}")
+        }
+        other => panic!("expected INVALID_ARGUMENT, got {other}"),
+    }
+    let refused = planner.calls.lock().unwrap().iter().filter(|c| c.0 == "easy-00003" && c.1 == 1).count();
+    assert_eq!(refused, 1, "INVALID_ARGUMENT is not retried");
+    let ids: Vec<String> = read_records(&out.join("episodes.jsonl")).unwrap().into_iter().map(|r| r.id).collect();
+    assert_eq!(ids, ["easy-00000", "easy-00001", "easy-00002"]);
+    let s: worldfly_sim::metrics::Summary =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(s.episodes, 3);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_server_that_stays_away_fails_after_the_retry_limit() {
+    // A port nobody listens on (bound, then released).
+    let addr = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap();
+    let pool = ServerPool::new(&[format!("http://{addr}")], None, FAST, Duration::from_secs(5)).unwrap();
+    let err = pool.info_all().await.unwrap_err();
+    match &err {
+        RemoteError::GaveUp { attempts, code, .. } => assert_eq!((*attempts, *code), (6, Code::Unavailable)),
+        other => panic!("expected GaveUp, got {other}"),
+    }
+    assert!(err.to_string().contains("--resume"), "{err}");
+}
