@@ -183,15 +183,9 @@ pub fn draw_episode_map(path: &Path, record: &EpisodeRecord, episode: &Episode, 
     let root = BitMapBackend::new(path, size).into_drawing_area();
     root.fill(&WHITE).map_err(|e| err(&e))?;
     let (word, colour) = outcome(record);
-    let caption = format!(
-        "{}: {} ({}), NE {:.1} m, {} steps, SPL {:.2}",
-        record.id,
-        word,
-        record.ended_by.name(),
-        record.ne,
-        record.steps,
-        record.spl
-    );
+    // The end reason only where the outcome word does not already say it.
+    let reason = if record.ended_by == EndedBy::Collision { String::new() } else { format!(" ({})", record.ended_by.name()) };
+    let caption = format!("{}: {word}{reason}, NE {:.1} m, {} steps, SPL {:.2}", record.id, record.ne, record.steps, record.spl);
     let mut chart = ChartBuilder::on(&root)
         .caption(caption, ("sans-serif", 18))
         .margin(margin)
@@ -375,7 +369,7 @@ fn markdown(summary: &Summary, records: &[EpisodeRecord], frames: &dyn Fn(&Episo
         s.push_str(&group_row(name, &length_range(third), g));
     }
     let _ = writeln!(s, "\n![SR by path length]({LENGTH_CHART})\n");
-    s.push_str("## Episodes\n\nMaps: grey buildings, blue expert path, the agent's path coloured by outcome ");
+    s.push_str("## Episodes\n\nMaps: grey buildings, the expert path wide in light blue, the agent's path coloured by outcome ");
     s.push_str("(green success, red collision, orange stopped short, purple invalid action, brown step cap), ");
     s.push_str("black dot the start, green circle the success radius around the goal.\n\n");
     s.push_str("| episode | outcome | ended by | NE (m) | steps | SPL | L (m) | P (m) | map | frames |\n|---|---|---|---:|---:|---:|---:|---:|---|---|\n");
