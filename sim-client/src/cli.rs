@@ -485,7 +485,15 @@ fn evaluate_remote(
         Some((ctx.kinematics(), cam))
     };
     let policy = format!("server:{}", model.model_id);
-    let run = WireRun { split: split.name(), policy: &policy, out_dir: args.out.as_deref(), resume: args.resume, progress: Some(progress) };
+    let frames_dir = args.out.as_ref().filter(|_| args.save_frames).map(|d| d.join(crate::frames_out::FRAMES_DIR));
+    let run = WireRun {
+        split: split.name(),
+        policy: &policy,
+        out_dir: args.out.as_deref(),
+        resume: args.resume,
+        progress: Some(progress),
+        save_frames: frames_dir.as_deref(),
+    };
     let result = run_split_remote(rt.handle(), &pool, &model, &run, &settings, episodes, &world);
     if result.is_err() {
         bar.abandon();

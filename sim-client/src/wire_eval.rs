@@ -31,6 +31,7 @@ use worldfly_proto::v1::{Frame, FrameEncoding, InfoResponse, PlanOptions, PlanRe
 
 use crate::episodes::{stream_seed, Episode};
 use crate::eval::{write_summary_with, Camera, EpisodeRunner, EvalConfig, EvalError, ProgressFn, RecordFile};
+use crate::frames_out::EpisodeFrames;
 use crate::imagination::{try_compare, QualityMean};
 use crate::metrics::{EpisodeRecord, ModelInfo, Summary};
 use crate::policy::{id_hash, ActionChunk, CHUNK_LEN, HISTORY_FRAMES};
@@ -72,6 +73,8 @@ pub enum WireError {
     UnknownMap { episode: String, map: String },
     #[error("--resume: {0}")]
     Resume(String),
+    #[error("--save-frames: {0}")]
+    Frames(#[from] crate::frames_out::FramesError),
 }
 
 /// The seed of the Plan at `step` of `episode_id`: a splitmix stream of the
@@ -121,6 +124,9 @@ pub struct WireRun<'a> {
     pub out_dir: Option<&'a Path>,
     pub resume: bool,
     pub progress: Option<&'a ProgressFn<'a>>,
+    /// `--save-frames`: write each finished episode's frame sheets here
+    /// ([`crate::frames_out`]) before its record.
+    pub save_frames: Option<&'a Path>,
 }
 
 /// A resumed directory must have been recorded with the same model and
@@ -213,7 +219,7 @@ pub fn run_split_remote(
                 }
                 let Some(episode) = todo.get(next.fetch_add(1, Ordering::Relaxed)) else { break };
                 let result = match world(episode) {
-                    Some((kin, camera)) => play_episode(rt, pool, settings, episode, kin, camera, abort),
+                    Some((kin, camera)) => play_episode(rt, pool, settings, run.save_frames, episode, kin, camera, abort),
                     None => Err(WireError::UnknownMap { episode: episode.id.clone(), map: episode.map.clone() }),
                 };
                 let failed = result.is_err();
@@ -266,10 +272,12 @@ pub fn run_split_remote(
 
 /// One episode, step by step against the server. `Ok(None)`: abandoned
 /// because another worker failed.
+#[allow(clippy::too_many_arguments)]
 fn play_episode(
     rt: &Handle,
     pool: &ServerPool,
     settings: &WireSettings,
+    save_frames: Option<&Path>,
     episode: &Episode,
     kin: Kinematics<'_>,
     camera: &dyn Camera,
@@ -279,14 +287,19 @@ fn play_episode(
     let mut voter = settings.voting.map(|(m, alpha)| ActionVoter::new(m, alpha));
     let mut lease = pool.lease();
     let mut scores: Vec<(f64, f64)> = Vec::new();
+    let mut sheets = save_frames.map(|_| EpisodeFrames::new(episode.id.clone()));
     while runner.ended_by().is_none() {
         if abort.load(Ordering::Relaxed) {
             return Ok(None);
         }
         let step = runner.steps();
+        let history = runner.frames();
+        if let (Some(sheets), Some(newest)) = (sheets.as_mut(), history.last()) {
+            sheets.push_observation(step, newest);
+        }
         let request = PlanRequest {
             instruction: episode.instruction.clone(),
-            frames: runner.frames().iter().map(|f| rgb8_frame(f)).collect(),
+            frames: history.iter().map(|f| rgb8_frame(f)).collect(),
             options: Some(PlanOptions {
                 denoising_steps: settings.denoising_steps,
                 return_future_frames: settings.imagination,
@@ -299,7 +312,10 @@ fn play_episode(
         let protocol = |problem: String| WireError::Protocol { server: lease.url().to_string(), episode: episode.id.clone(), step, problem };
         let vectors = chunk_vectors(&response, CHUNK_LEN).map_err(protocol)?;
         if settings.imagination {
-            imagination_step(&response, &vectors, runner.pose(), kin, camera, &mut scores).map_err(protocol)?;
+            let (imagined, real) = imagination_step(&response, &vectors, runner.pose(), kin, camera, &mut scores).map_err(protocol)?;
+            if let Some(sheets) = sheets.as_mut() {
+                sheets.push_imagined(step, &imagined, &real);
+            }
         }
         let chunk = match voter.as_mut() {
             // No valid vote at all: an empty chunk, which ends as invalid_action.
@@ -311,6 +327,9 @@ fn play_episode(
     let mut record = runner.record();
     if settings.imagination {
         record.imagination = Some(QualityMean::of(&scores));
+    }
+    if let (Some(sheets), Some(dir)) = (sheets, save_frames) {
+        sheets.write(dir)?;
     }
     Ok(Some(record))
 }
@@ -360,7 +379,8 @@ pub fn frame_to_rgb(frame: &Frame) -> Result<RgbImage, String> {
 /// rendered after executing the predicted actions 1..k from `pose` (a
 /// counterfactual rollout with the episode's kinematics and camera that does
 /// not touch the episode). The rollout stops at a predicted Stop, an invalid
-/// vector or a collision: there is no real frame to compare beyond.
+/// vector or a collision: there is no real frame to compare beyond. Returns
+/// every imagined frame and the rendered ones (as many as were compared).
 fn imagination_step(
     response: &PlanResponse,
     vectors: &[[f32; ACTION_DIM]],
@@ -368,7 +388,7 @@ fn imagination_step(
     kin: Kinematics<'_>,
     camera: &dyn Camera,
     scores: &mut Vec<(f64, f64)>,
-) -> Result<(), String> {
+) -> Result<(Vec<RgbImage>, Vec<RgbImage>), String> {
     if response.future_frames.len() != vectors.len() {
         return Err(format!(
             "PlanResponse.future_frames has {} frames, expected {} (return_future_frames was set)",
@@ -376,19 +396,26 @@ fn imagination_step(
             vectors.len()
         ));
     }
-    for (k, (v, frame)) in vectors.iter().zip(&response.future_frames).enumerate() {
+    let imagined: Vec<RgbImage> = response
+        .future_frames
+        .iter()
+        .enumerate()
+        .map(|(k, f)| frame_to_rgb(f).map_err(|e| format!("PlanResponse.future_frames[{k}]: {e}")))
+        .collect::<Result<_, _>>()?;
+    let mut rendered = Vec::with_capacity(imagined.len());
+    for (k, (v, frame)) in vectors.iter().zip(&imagined).enumerate() {
         let d = decode_action(v);
         if !d.valid || d.primitive == Primitive::Stop {
             break;
         }
         let StepOutcome::Moved(next) = kin.step(pose, d.primitive) else { break };
-        let imagined = frame_to_rgb(frame).map_err(|e| format!("PlanResponse.future_frames[{k}]: {e}"))?;
-        let rendered = camera.render(&next);
-        let score = try_compare(&imagined, &rendered).map_err(|e| format!("PlanResponse.future_frames[{k}]: {e}"))?;
+        let real = camera.render(&next);
+        let score = try_compare(frame, &real).map_err(|e| format!("PlanResponse.future_frames[{k}]: {e}"))?;
         scores.push(score);
+        rendered.push(real);
         pose = next;
     }
-    Ok(())
+    Ok((imagined, rendered))
 }
 
 #[cfg(test)]
@@ -459,8 +486,10 @@ mod tests {
         let vectors = vec![fwd, fwd, stop, fwd];
         let resp = PlanResponse { future_frames: frames, ..response(&vectors.iter().map(|v| v.to_vec()).collect::<Vec<_>>()) };
         let mut scores = Vec::new();
-        imagination_step(&resp, &vectors, start, kin, &XCamera, &mut scores).unwrap();
+        let (imagined, real) = imagination_step(&resp, &vectors, start, kin, &XCamera, &mut scores).unwrap();
         assert_eq!(scores.len(), 2, "the rollout stops at the predicted Stop");
+        assert_eq!((imagined.len(), real.len()), (4, 2));
+        assert_eq!(real[1].get_pixel(0, 0)[0], 6);
         assert_eq!(scores[0].0, crate::imagination::PSNR_CAP_DB);
         assert!(scores[1].0 < 20.0, "{:?}", scores[1]);
         let short = PlanResponse { future_frames: vec![], ..resp };

@@ -123,7 +123,8 @@ fn settings(concurrency: usize, voting: Option<(usize, f64)>) -> WireSettings {
 const FAST: RetryPolicy = RetryPolicy { limit: 5, initial: Duration::from_millis(5), max: Duration::from_millis(20) };
 
 /// Connect, check Info, run the episodes into `out`, all off the async workers.
-async fn evaluate(url: &str, s: WireSettings, eps: Vec<Episode>, out: &Path) -> Result<(ModelInfo, String), WireError> {
+/// With `frames`, `--save-frames` into `out/frames`.
+async fn evaluate(url: &str, s: WireSettings, eps: Vec<Episode>, out: &Path, frames: bool) -> Result<(ModelInfo, String), WireError> {
     let (url, out) = (url.to_string(), out.to_path_buf());
     let handle = tokio::runtime::Handle::current();
     tokio::task::spawn_blocking(move || {
@@ -132,7 +133,9 @@ async fn evaluate(url: &str, s: WireSettings, eps: Vec<Episode>, out: &Path) -> 
         let (_, model) = handle.block_on(check_servers(&pool, &s))?;
         let world = OpenSky;
         let world_fn = |_: &Episode| Some((Kinematics::new(&world, 1.0), &XCamera as &dyn Camera));
-        let run = WireRun { split: "easy", policy: "server:scripted", out_dir: Some(&out), resume: false, progress: None };
+        let frames_dir = out.join(worldfly_sim::frames_out::FRAMES_DIR);
+        let save_frames = frames.then_some(frames_dir.as_path());
+        let run = WireRun { split: "easy", policy: "server:scripted", out_dir: Some(&out), resume: false, progress: None, save_frames };
         run_split_remote(&handle, &pool, &model, &run, &s, &eps, &world_fn)?;
         Ok((model, std::fs::read_to_string(out.join("summary.json")).unwrap()))
     })
@@ -146,10 +149,10 @@ async fn multi_step_episodes_are_reproducible_at_any_concurrency_and_retry_a_ful
     let url = serve(planner.clone()).await;
     let dir = tempfile::tempdir().unwrap();
     let (one, many) = (dir.path().join("one"), dir.path().join("many"));
-    let (model, serial) = evaluate(&url, settings(1, None), episodes(6), &one).await.unwrap();
+    let (model, serial) = evaluate(&url, settings(1, None), episodes(6), &one, false).await.unwrap();
     assert_eq!((model.model_id.as_str(), model.denoising_steps), ("scripted", 4), "the server's default steps");
     assert_eq!(planner.exhausted.load(Ordering::SeqCst), 0, "the RESOURCE_EXHAUSTED answers were retried");
-    let (_, concurrent) = evaluate(&url, settings(4, None), episodes(6), &many).await.unwrap();
+    let (_, concurrent) = evaluate(&url, settings(4, None), episodes(6), &many, false).await.unwrap();
     assert_eq!(serial, concurrent, "summary.json must not depend on the order episodes finish in");
 
     // Forward 3 m, Forward 3 m, Stop: 3 Plans per episode, steps 0..3, each
@@ -171,10 +174,16 @@ async fn multi_step_episodes_are_reproducible_at_any_concurrency_and_retry_a_ful
     // With temporal voting the older Forward chunks outvote the first Stop:
     // step 2 executes Forward (weights e^-0.2 + e^-0.4 > 1), step 3 Stop.
     let voted = dir.path().join("voted");
-    evaluate(&url, settings(2, Some((4, 0.2))), episodes(2), &voted).await.unwrap();
+    evaluate(&url, settings(2, Some((4, 0.2))), episodes(2), &voted, true).await.unwrap();
     for r in read_records(&voted.join("episodes.jsonl")).unwrap() {
         assert_eq!((r.steps, r.ended_by), (4, EndedBy::Stop), "{}", r.id);
         assert_eq!(r.positions.last(), Some(&[9.0, 0.0, 10.0]));
+        // --save-frames: one FPV cell per Plan (the frames the server was sent).
+        let index: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(voted.join("frames").join(format!("{}.json", r.id))).expect("frames index"),
+        )
+        .unwrap();
+        assert_eq!(index["observation_steps"], serde_json::json!([0, 1, 2, 3]), "{}", r.id);
     }
 }
 
@@ -184,7 +193,7 @@ async fn invalid_argument_fails_at_once_after_the_finished_episodes_are_written(
     let url = serve(planner.clone()).await;
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("run");
-    let err = evaluate(&url, settings(1, None), episodes(6), &out).await.unwrap_err();
+    let err = evaluate(&url, settings(1, None), episodes(6), &out, false).await.unwrap_err();
     match &err {
         WireError::Remote(RemoteError::Failed { code: Code::InvalidArgument, message, .. }) => {
             assert!(message.contains("frames[0].data"), "{message}")
