@@ -270,13 +270,42 @@ impl WorldFlyConfig {
         }
     }
 
+    /// The paper's frame pipeline with a CPU-sized denoiser: everything of
+    /// [`WorldFlyConfig::paper`] that touches frames (224x224, the real
+    /// LTX-Video 0.9.1 VAE at full width, 128 x 7 x 7 latents, patch 1,
+    /// L_h = 3, K = 4) but the `small` preset's T5 and a 2-layer denoiser
+    /// (D_world 256, D_act 128) instead of T5 XXL and 28 layers at 2048
+    /// (about 12 B parameters with T5, which do not fit a 24 GiB machine in
+    /// f32). For end-to-end runs of the paper's codec through the server.
+    pub fn paper_reduced() -> Self {
+        let text = T5Config::small();
+        Self {
+            preset: "paper-reduced".into(),
+            text_dim: text.d_model,
+            text,
+            d_world: 256,
+            d_act: 128,
+            num_layers: 2,
+            coupling_every: 2,
+            world_heads: 2,
+            act_heads: 2,
+            time_embed_dim: 128,
+            denoising_steps: 10,
+            ..Self::paper()
+        }
+    }
+
     /// A preset by name.
     pub fn preset(name: &str) -> Result<Self, ModelError> {
         match name {
             "tiny" => Ok(Self::tiny()),
             "small" => Ok(Self::small()),
             "paper" => Ok(Self::paper()),
-            other => Err(ModelError::config("preset", format!("unknown preset {other:?} (tiny, small, paper)"))),
+            "paper-reduced" => Ok(Self::paper_reduced()),
+            other => Err(ModelError::config(
+                "preset",
+                format!("unknown preset {other:?} (tiny, small, paper, paper-reduced)"),
+            )),
         }
     }
 
@@ -401,7 +430,7 @@ mod tests {
 
     #[test]
     fn presets_validate_and_round_trip_through_json() {
-        for name in ["tiny", "small", "paper"] {
+        for name in ["tiny", "small", "paper", "paper-reduced"] {
             let cfg = WorldFlyConfig::preset(name).unwrap();
             cfg.validate().unwrap();
             let json = serde_json::to_string_pretty(&cfg).unwrap();

@@ -5,7 +5,7 @@
 //! Module map:
 //! * [`config`]: `WorldFlyConfig` (the model directory's `config.json`) and presets.
 //! * `text`: T5 text encoder with padding mask and the instruction tokenizer.
-//! * `codec`: per-frame codecs (`FrameCodec`, the small `ConvVae`).
+//! * `codec`: per-frame codecs (`FrameCodec`, the small `ConvVae`, the LTX-Video VAE).
 //! * [`transformer`]: the dual-branch denoiser (world-model + action-expert branches).
 //! * [`flow`]: flow-matching loss, Euler sampler, action normalisation and decoding.
 //! * [`plan`]: `WorldFly`, the bundled model, and its batched `plan` API.

@@ -4,7 +4,14 @@
 //! worldfly-model params --preset paper            # parameters per branch (analytic, nothing allocated)
 //! worldfly-model bench  --preset small            # step / plan timings and GFLOP/s vs matmul GFLOP/s
 //! worldfly-model config --preset small            # print the preset's config.json
+//! worldfly-model bench-codec --ltx-version 0.9.1  # LTX-Video VAE encode / decode ms per 224x224 frame
+//! worldfly-model init --preset paper-reduced --out DIR   # a loadable model directory, random weights
+//! worldfly-model plan-once --model DIR            # load DIR as the server does, one Plan with imagined frames
 //! ```
+//!
+//! `bench-codec` builds the LTX-Video VAE at its real widths with seeded random
+//! weights (timings do not depend on the values) and times single-frame
+//! encodes and decodes, as a Plan runs them.
 
 use std::time::Instant;
 
@@ -53,6 +60,42 @@ enum Cmd {
         /// Batch size of the batched-plan and training-step measurements.
         #[arg(long, default_value_t = 8)]
         batch: usize,
+    },
+    /// Write a model directory of a preset with seeded random weights and a
+    /// tokenizer trained on a few sentences (loadable by the server; it has
+    /// learned nothing).
+    Init {
+        #[arg(long)]
+        preset: String,
+        #[arg(long)]
+        out: std::path::PathBuf,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+    /// Load a model directory as the server does and run one Plan (three
+    /// synthetic history frames, future frames decoded), printing its timings.
+    PlanOnce {
+        #[arg(long)]
+        model: std::path::PathBuf,
+        /// Euler steps (default: the model config's).
+        #[arg(long)]
+        denoising_steps: Option<usize>,
+    },
+    /// Time the LTX-Video VAE (the paper preset's codec) at its real widths,
+    /// random weights: encode and decode ms per frame.
+    BenchCodec {
+        /// LTX-Video VAE layout: 0.9.0, 0.9.1 (the paper preset's) or 0.9.5.
+        #[arg(long, default_value = "0.9.1")]
+        ltx_version: String,
+        /// Frame height and width (a multiple of 32).
+        #[arg(long, default_value_t = 224)]
+        size: usize,
+        /// Frames per encode / decode call (4 = one Plan's imagined frames).
+        #[arg(long, default_value_t = 1)]
+        batch: usize,
+        /// Repetitions of each timed measurement (the median is reported).
+        #[arg(long, default_value_t = 3)]
+        iters: usize,
     },
 }
 
@@ -281,6 +324,94 @@ fn bench(preset: &str, variant: &str, iters: usize, batch: usize) -> Result<()> 
     Ok(())
 }
 
+fn plan_once(dir: &std::path::Path, steps: Option<usize>) -> Result<()> {
+    let t = Instant::now();
+    let model = WorldFly::load(dir, &Device::Cpu)?;
+    let cfg = model.config().clone();
+    println!(
+        "loaded {} (preset {}, codec {}) in {:.1} s",
+        dir.display(),
+        cfg.preset,
+        model.codec().name(),
+        t.elapsed().as_secs_f64()
+    );
+    let (w, h) = (cfg.image_width, cfg.image_height);
+    let frame = |s: u8| {
+        FrameInput::Rgb8(Rgb8Image { width: w, height: h, data: (0..w * h * 3).map(|i| (i as u8).wrapping_mul(s)).collect() })
+    };
+    let input = PlanInput {
+        instruction: Instruction::Text("fly forward along the street and turn left at the second intersection".into()),
+        frames: vec![frame(1), frame(3), frame(5)],
+        denoising_steps: steps,
+        seed: 1,
+        return_future_frames: true,
+    };
+    let t = Instant::now();
+    let out = model.plan(std::slice::from_ref(&input))?.pop().context("no plan output")?;
+    let tm = out.timings;
+    let frames = out.future_frames.as_ref().map(|f| f.len()).unwrap_or(0);
+    let size = out.future_frames.as_ref().and_then(|f| f.first()).map(|f| (f.width, f.height));
+    println!(
+        "plan: {} actions, {frames} future frames {size:?}, {} steps, {:.0} ms (text {:.0}, encode {:.0}, denoise {:.0}, decode {:.0})",
+        out.actions.len(),
+        out.denoising_steps,
+        t.elapsed().as_secs_f64() * 1e3,
+        tm.text_ms,
+        tm.encode_ms,
+        tm.denoise_ms,
+        tm.decode_ms
+    );
+    if frames != cfg.chunk_length {
+        bail!("expected {} decoded future frames, got {frames}", cfg.chunk_length);
+    }
+    Ok(())
+}
+
+fn bench_codec(version: &str, size: usize, batch: usize, iters: usize) -> Result<()> {
+    use worldfly_model::codec::{FrameCodec, LtxVaeConfig, LtxVideoVae};
+    let cfg = LtxVaeConfig::version(version).with_context(|| format!("unknown LTX-Video VAE version {version:?} (0.9.0, 0.9.1, 0.9.5)"))?;
+    let dev = Device::Cpu;
+    println!(
+        "bench-codec ltx-video-vae {version}, {size}x{size}, batch {batch}, threads {}",
+        std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "default".into())
+    );
+    let t0 = Instant::now();
+    let varmap = VarMap::new();
+    let vb = worldfly_model::checkpoint::seeded_var_builder(&varmap, 0, &dev);
+    let vae = LtxVideoVae::new(cfg, (size, size), vb)?;
+    let n: usize = varmap.all_vars().iter().map(|v| v.elem_count()).sum();
+    let enc: usize = varmap
+        .data()
+        .lock()
+        .map_err(|_| anyhow::anyhow!("VarMap lock poisoned"))?
+        .iter()
+        .filter(|(k, _)| k.starts_with("encoder."))
+        .map(|(_, v)| v.elem_count())
+        .sum();
+    println!(
+        "parameters: {} (encoder {}, decoder {}), random init {:.1} s",
+        millions(n),
+        millions(enc),
+        millions(n - enc),
+        t0.elapsed().as_secs_f64()
+    );
+    let frames = Tensor::rand(0f32, 1f32, (batch, 3, size, size), &dev)?;
+    let mut z = vae.encode(&frames)?;
+    let t_enc = time_it(iters, || {
+        z = vae.encode(&frames)?;
+        Ok(())
+    })?;
+    println!("latents {:?}", z.dims());
+    let t_dec = time_it(iters, || {
+        vae.decode(&z)?;
+        Ok(())
+    })?;
+    let per = |t: f64| t * 1e3 / batch as f64;
+    println!("encode: {:.0} ms per frame ({:.0} ms per call of {batch})", per(t_enc), t_enc * 1e3);
+    println!("decode: {:.0} ms per frame ({:.0} ms per call of {batch})", per(t_dec), t_dec * 1e3);
+    Ok(())
+}
+
 fn main() -> Result<()> {
     worldfly_model::preprocess::pin_cpu_threads();
     let cli = Cli::parse();
@@ -296,6 +427,23 @@ fn main() -> Result<()> {
                 bail!("--iters and --batch must be positive");
             }
             bench(&preset, &variant, iters, batch)
+        }
+        Cmd::Init { preset, out, seed } => {
+            let t = Instant::now();
+            let tokenizer = bench_tokenizer()?;
+            let mut cfg = WorldFlyConfig::preset(&preset)?;
+            cfg.text.vocab_size = cfg.text.vocab_size.max(tokenizer.vocab_size());
+            std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+            WorldFly::random_init(cfg, tokenizer, &Device::Cpu, seed)?.save(&out)?;
+            println!("wrote {} (preset {preset}, seed {seed}) in {:.1} s", out.display(), t.elapsed().as_secs_f64());
+            Ok(())
+        }
+        Cmd::PlanOnce { model, denoising_steps } => plan_once(&model, denoising_steps),
+        Cmd::BenchCodec { ltx_version, size, batch, iters } => {
+            if iters == 0 || batch == 0 || size == 0 {
+                bail!("--iters, --batch and --size must be positive");
+            }
+            bench_codec(&ltx_version, size, batch, iters)
         }
     }
 }
