@@ -38,6 +38,9 @@ use crate::transformer::{DualBranchConfig, Variant};
 /// Which frame codec the model uses, with its settings.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "kind", content = "config")]
+// The LTX variant carries diffusers' whole config (a few hundred bytes); a
+// config is built once per model load, so boxing it would buy nothing.
+#[allow(clippy::large_enum_variant)]
 pub enum CodecConfig {
     /// The small convolutional VAE of `codec::conv_vae` (tiny and small presets).
     #[serde(rename = "worldfly-conv-vae")]
@@ -382,7 +385,7 @@ impl WorldFlyConfig {
         if let CodecConfig::LtxVideo(c) = &self.codec {
             c.validate().map_err(|e| ModelError::config("codec", e))?;
             let f = c.spatial_compression();
-            if self.image_height % f != 0 || self.image_width % f != 0 {
+            if !self.image_height.is_multiple_of(f) || !self.image_width.is_multiple_of(f) {
                 return Err(ModelError::config(
                     "image_height",
                     format!("{}x{} is not a multiple of the LTX VAE's {f}x compression", self.image_height, self.image_width),

@@ -124,3 +124,41 @@ fn loading_errors_name_the_file_or_field() {
     let err = LtxVideoVae::from_diffusers_dir(&fixture_dir("v0_9_1"), (48, 64), &Device::Cpu).unwrap_err().to_string();
     assert!(err.contains("32x"), "{err}");
 }
+
+fn fixture_weights(layout: &str) -> (LtxVaeConfig, HashMap<String, Tensor>) {
+    let dir = fixture_dir(layout);
+    let cfg = serde_json::from_str(&std::fs::read_to_string(dir.join("config.json")).unwrap()).unwrap();
+    let w = candle_core::safetensors::load(dir.join("diffusion_pytorch_model.safetensors"), &Device::Cpu).unwrap();
+    (cfg, w)
+}
+
+#[test]
+fn noise_injection_is_used_and_deterministic() {
+    // The fixture keeps the 0.9.1 noise scales at zero (torch's noise stream
+    // cannot be matched); with non-zero scales the noise must change the
+    // output, identically on every call.
+    let (cfg, mut w) = fixture_weights("v0_9_1");
+    let names: Vec<String> = w.keys().filter(|k| k.contains("per_channel_scale")).cloned().collect();
+    assert!(!names.is_empty(), "the 0.9.1 fixture has noise-injection parameters");
+    for n in &names {
+        let t = (w[n].ones_like().unwrap() * 0.5).unwrap();
+        w.insert(n.clone(), t);
+    }
+    let vae = LtxVideoVae::new(cfg, (64, 64), candle_nn::VarBuilder::from_tensors(w, candle_core::DType::F32, &Device::Cpu)).unwrap();
+    let exp = expected("v0_9_1");
+    let a = vae.decode_raw(&exp["decode_in"]).unwrap();
+    let b = vae.decode_raw(&exp["decode_in"]).unwrap();
+    assert_eq!(max_abs(&(&a - &b).unwrap()), 0.0, "decoding is deterministic");
+    assert!(rel_err(&a, &exp["decode_out"]) > 1e-3, "non-zero noise scales change the output");
+}
+
+#[test]
+fn missing_latent_statistics_default_to_identity_as_in_diffusers() {
+    let (cfg, mut w) = fixture_weights("v0_9_0");
+    w.remove("latents_mean");
+    w.remove("latents_std");
+    let vae = LtxVideoVae::new(cfg, (64, 64), candle_nn::VarBuilder::from_tensors(w, candle_core::DType::F32, &Device::Cpu)).unwrap();
+    let exp = expected("v0_9_0");
+    let z = &exp["latent_mean"];
+    assert_eq!(max_abs(&(vae.normalise(z).unwrap() - z).unwrap()), 0.0);
+}

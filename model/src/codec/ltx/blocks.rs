@@ -257,7 +257,7 @@ pub struct SpaceToDepthDown {
 impl SpaceToDepthDown {
     pub fn new(in_c: usize, out_c: usize, stride: (usize, usize, usize), vb: VarBuilder) -> Result<Self> {
         let prod = stride.0 * stride.1 * stride.2;
-        if out_c % prod != 0 || (in_c * prod) % out_c != 0 {
+        if !out_c.is_multiple_of(prod) || !(in_c * prod).is_multiple_of(out_c) {
             candle_core::bail!("{}: widths {in_c} -> {out_c} do not divide by the stride volume {prod}", vb.prefix());
         }
         let conv = FrameConv::new(in_c, out_c / prod, 3, 1, vb.pp("conv").pp("conv"))?;
@@ -298,7 +298,7 @@ impl DepthToSpaceUp {
     pub fn new(in_c: usize, residual: bool, upscale_factor: usize, vb: VarBuilder) -> Result<Self> {
         let stride = (2usize, 2usize, 2usize);
         let prod = stride.0 * stride.1 * stride.2;
-        if (in_c * prod) % upscale_factor != 0 || (residual && in_c % prod != 0) {
+        if !(in_c * prod).is_multiple_of(upscale_factor) || (residual && !in_c.is_multiple_of(prod)) {
             candle_core::bail!("{}: width {in_c} does not fit stride volume {prod} and upscale factor {upscale_factor}", vb.prefix());
         }
         let out_c = in_c * prod / upscale_factor;

@@ -232,7 +232,7 @@ impl LtxVaeConfig {
             need(len >= nu, field, format!("has {len} entries, expected {nu} (one per up block)"))?;
         }
         need(
-            self.decoder_inject_noise.len() >= nu + 1,
+            self.decoder_inject_noise.len() > nu,
             "decoder_inject_noise",
             format!("has {} entries, expected {}", self.decoder_inject_noise.len(), nu + 1),
         )?;

@@ -100,17 +100,31 @@ impl LtxVideoVae {
     pub fn new(cfg: LtxVaeConfig, input_size: (usize, usize), vb: VarBuilder) -> std::result::Result<Self, ModelError> {
         cfg.validate().map_err(|e| ModelError::config("codec", e))?;
         let f = cfg.spatial_compression();
-        if input_size.0 == 0 || input_size.0 % f != 0 || input_size.1 == 0 || input_size.1 % f != 0 {
+        if input_size.0 == 0 || !input_size.0.is_multiple_of(f) || input_size.1 == 0 || !input_size.1.is_multiple_of(f) {
             return Err(ModelError::config(
                 "image_height",
                 format!("frames of {}x{} are not a positive multiple of the codec's {f}x spatial compression", input_size.0, input_size.1),
             ));
         }
+        let c = cfg.latent_channels;
+        // diffusers registers these buffers with zeros / ones and keeps those
+        // values when a checkpoint lacks them (some 0.9.0 conversions do); do
+        // the same, loudly.
+        let stat = |name: &str, init: f64| -> Result<Tensor> {
+            if vb.contains_tensor(name) || !vb.contains_tensor("encoder.conv_in.conv.weight") {
+                // Present, or a fresh (random-init) builder that creates it.
+                vb.get_with_hints(c, name, Init::Const(init))
+            } else {
+                tracing::warn!("ltx-video-vae: checkpoint has no {name}; using {init} as diffusers does");
+                Tensor::full(init as f32, c, vb.device())
+            }
+        };
+        let latents_mean = stat("latents_mean", 0.0)?.reshape((1, c, 1, 1))?;
+        let latents_std = stat("latents_std", 1.0)?.reshape((1, c, 1, 1))?;
+        // Built after the statistics: `stat` tells a fresh builder from a
+        // checkpoint by the encoder's first weight.
         let encoder = Encoder::new(&cfg, vb.pp("encoder"))?;
         let decoder = Decoder::new(&cfg, vb.pp("decoder"))?;
-        let c = cfg.latent_channels;
-        let latents_mean = vb.get_with_hints(c, "latents_mean", Init::Const(0.0))?.reshape((1, c, 1, 1))?;
-        let latents_std = vb.get_with_hints(c, "latents_std", Init::Const(1.0))?.reshape((1, c, 1, 1))?;
         if latents_std.min_keepdim(1)?.flatten_all()?.to_vec1::<f32>()?[0] <= 0.0 {
             return Err(ModelError::config("codec", "latents_std has a non-positive entry"));
         }
