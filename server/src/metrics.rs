@@ -38,10 +38,15 @@ pub const LATENCY_BUCKETS: &[f64] =
 pub const BATCH_BUCKETS: &[f64] = &[1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 32.0, 64.0];
 
 static HANDLE: OnceLock<PrometheusHandle> = OnceLock::new();
+/// Held while installing: two servers starting at the same time in one
+/// process (parallel tests) would otherwise race between one installing the
+/// recorder and publishing its handle, and the other would fail.
+static INSTALLING: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 /// Install the global recorder once per process (tests start several servers
 /// in one process; they share it) and return its handle.
 pub fn install() -> anyhow::Result<PrometheusHandle> {
+    let _installing = INSTALLING.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
     if let Some(h) = HANDLE.get() {
         return Ok(h.clone());
     }
