@@ -63,3 +63,39 @@ fn ltx_codec_model_saves_loads_and_plans_with_imagined_frames() {
     let d = (&one[0].0 - &three[0].0).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
     assert!(d < 1e-5, "batch-dependent latents: {d}");
 }
+
+#[test]
+fn imported_diffusers_vae_runs_inside_the_model_with_parity() {
+    use worldfly_model::codec::{import_diffusers_vae, LtxVideoVae};
+    let fixture = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/ltx_vae_tiny/v0_9_1");
+    let cfg = tiny_ltx_config();
+    let corpus: Vec<String> = ["fly forward along the street", "turn left and stop"].iter().map(|s| s.to_string()).collect();
+    let tokenizer = InstructionTokenizer::train(&corpus, 60, 0).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    WorldFly::random_init(cfg, tokenizer, &Device::Cpu, 5).unwrap().save(dir.path()).unwrap();
+    import_diffusers_vae(&fixture, dir.path()).unwrap();
+    assert!(dir.path().join("vae.safetensors").is_file());
+    let model = WorldFly::load(dir.path(), &Device::Cpu).unwrap();
+
+    let reference = LtxVideoVae::from_diffusers_dir(&fixture, (64, 64), &Device::Cpu).unwrap();
+    let exp = candle_core::safetensors::load(fixture.join("expected.safetensors"), &Device::Cpu).unwrap();
+    let frames: Vec<FrameInput> = (0..3).map(|i| FrameInput::Tensor(exp["images"].get(i).unwrap())).collect();
+    let z = model.encode_frames(&frames).unwrap();
+    let z = candle_core::Tensor::stack(&z.iter().map(|l| l.0.clone()).collect::<Vec<_>>(), 0).unwrap();
+    let want = reference.normalise(&exp["latent_mean"]).unwrap();
+    let err = (&z - &want).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+    assert!(err < 1e-4, "imported VAE latents differ from diffusers' by {err}");
+    let decoded = model.codec().decode(&z).unwrap();
+    let want = ((&exp["recon"] + 1.0).unwrap() * 0.5).unwrap().clamp(0f32, 1f32).unwrap();
+    let err = (&decoded - &want).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+    assert!(err < 1e-4, "imported VAE reconstructions differ from diffusers' by {err}");
+
+    // A checkpoint of another geometry is refused, naming the config at fault.
+    let other = fixture.parent().unwrap().join("v0_9_0");
+    let mut bad = serde_json::from_str::<serde_json::Value>(&std::fs::read_to_string(other.join("config.json")).unwrap()).unwrap();
+    bad["latent_channels"] = serde_json::json!(8);
+    let bad_dir = tempfile::tempdir().unwrap();
+    std::fs::write(bad_dir.path().join("config.json"), bad.to_string()).unwrap();
+    let err = import_diffusers_vae(bad_dir.path(), dir.path()).unwrap_err().to_string();
+    assert!(err.contains("config.json") && err.contains("latent"), "{err}");
+}

@@ -7,6 +7,7 @@
 //! worldfly-model bench-codec --ltx-version 0.9.1  # LTX-Video VAE encode / decode ms per 224x224 frame
 //! worldfly-model init --preset paper-reduced --out DIR   # a loadable model directory, random weights
 //! worldfly-model plan-once --model DIR            # load DIR as the server does, one Plan with imagined frames
+//! worldfly-model import-ltx-vae --diffusers VAE_DIR --model DIR   # real LTX-Video VAE weights into DIR
 //! ```
 //!
 //! `bench-codec` builds the LTX-Video VAE at its real widths with seeded random
@@ -80,6 +81,16 @@ enum Cmd {
         /// Euler steps (default: the model config's).
         #[arg(long)]
         denoising_steps: Option<usize>,
+    },
+    /// Make a diffusers LTX-Video VAE (`vae/config.json` +
+    /// `vae/diffusion_pytorch_model.safetensors`) the codec of a model
+    /// directory: writes `vae.safetensors`, drops `vae.*` from
+    /// `model.safetensors`, sets `codec` in `config.json`.
+    ImportLtxVae {
+        #[arg(long)]
+        diffusers: std::path::PathBuf,
+        #[arg(long)]
+        model: std::path::PathBuf,
     },
     /// Time the LTX-Video VAE (the paper preset's codec) at its real widths,
     /// random weights: encode and decode ms per frame.
@@ -436,6 +447,12 @@ fn main() -> Result<()> {
             std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
             WorldFly::random_init(cfg, tokenizer, &Device::Cpu, seed)?.save(&out)?;
             println!("wrote {} (preset {preset}, seed {seed}) in {:.1} s", out.display(), t.elapsed().as_secs_f64());
+            Ok(())
+        }
+        Cmd::ImportLtxVae { diffusers, model } => {
+            let t = Instant::now();
+            worldfly_model::codec::import_diffusers_vae(&diffusers, &model)?;
+            println!("imported {} into {} in {:.1} s", diffusers.display(), model.display(), t.elapsed().as_secs_f64());
             Ok(())
         }
         Cmd::PlanOnce { model, denoising_steps } => plan_once(&model, denoising_steps),

@@ -28,7 +28,7 @@ pub use conv_vae::{
     ConvVae, ConvVaeConfig, ConvVaeConfigError, LatentStats, ReconLoss, VaeLoss, CONV_VAE_NAME,
     CONV_VAE_PREFIX,
 };
-pub use ltx::{LtxVaeConfig, LtxVideoVae, LTX_VAE_NAME, LTX_VAE_PREFIX};
+pub use ltx::{import_diffusers_vae, LtxVaeConfig, LtxVideoVae, LTX_VAE_NAME, LTX_VAE_PREFIX};
 pub use metrics::{psnr, ssim};
 
 use candle_core::{Result, Tensor};

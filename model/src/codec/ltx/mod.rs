@@ -52,9 +52,11 @@
 
 pub mod blocks;
 pub mod config;
+pub mod import;
 pub mod vae;
 
 pub use config::LtxVaeConfig;
+pub use import::import_diffusers_vae;
 
 use std::path::Path;
 
@@ -147,6 +149,22 @@ impl LtxVideoVae {
             .map_err(|e| ModelError::file(&weights, e))?;
         Self::new(cfg, input_size, vb).map_err(|e| match e {
             ModelError::Candle(err) => ModelError::file(&weights, err),
+            other => other,
+        })
+    }
+
+    /// Builds the VAE from a safetensors file holding it under `vae.` (a
+    /// WorldFly `vae.safetensors`).
+    pub fn from_prefixed_file(
+        weights: &Path,
+        cfg: LtxVaeConfig,
+        input_size: (usize, usize),
+    ) -> std::result::Result<Self, ModelError> {
+        // SAFETY: mapped read-only; weight files are not modified in place.
+        let vb = unsafe { VarBuilder::from_mmaped_safetensors(&[weights], DType::F32, &Device::Cpu) }
+            .map_err(|e| ModelError::file(weights, e))?;
+        Self::new(cfg, input_size, vb.pp(LTX_VAE_PREFIX)).map_err(|e| match e {
+            ModelError::Candle(err) => ModelError::file(weights, err),
             other => other,
         })
     }
