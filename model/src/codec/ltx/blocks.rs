@@ -107,9 +107,12 @@ impl NoiseSource {
         Self { rng: ChaCha8Rng::seed_from_u64(seed) }
     }
 
-    fn spatial(&mut self, h: usize, w: usize, device: &Device) -> Result<Tensor> {
+    /// `x + scale * n` with fresh noise `n` `[1, 1, H, W]` and `scale` `[1, C, 1, 1]`.
+    fn add_scaled(&mut self, x: &Tensor, scale: &Tensor) -> Result<Tensor> {
+        let (_, _, h, w) = x.dims4()?;
         let v: Vec<f32> = (0..h * w).map(|_| StandardNormal.sample(&mut self.rng)).collect();
-        Tensor::from_vec(v, (1, 1, h, w), &Device::Cpu)?.to_device(device)
+        let n = Tensor::from_vec(v, (1, 1, h, w), &Device::Cpu)?.to_device(x.device())?;
+        x.broadcast_add(&n.broadcast_mul(scale)?)
     }
 }
 
@@ -185,8 +188,7 @@ impl ResnetBlock {
         }
         h = self.conv1.forward(&candle_nn::ops::silu(&h)?)?;
         if let Some((s1, _)) = &self.noise_scales {
-            let (_, _, hh, ww) = h.dims4()?;
-            h = h.broadcast_add(&noise.spatial(hh, ww, h.device())?.broadcast_mul(s1)?)?;
+            h = noise.add_scaled(&h, s1)?;
         }
         h = rms_norm_channels(&h, 1e-8)?;
         if let Some((_, _, shift2, scale2)) = &mods {
@@ -194,8 +196,7 @@ impl ResnetBlock {
         }
         h = self.conv2.forward(&candle_nn::ops::silu(&h)?)?;
         if let Some((_, s2)) = &self.noise_scales {
-            let (_, _, hh, ww) = h.dims4()?;
-            h = h.broadcast_add(&noise.spatial(hh, ww, h.device())?.broadcast_mul(s2)?)?;
+            h = noise.add_scaled(&h, s2)?;
         }
         let skip = match &self.shortcut {
             Some((norm, conv)) => conv.forward(&norm.forward(x)?)?,
@@ -222,10 +223,10 @@ pub fn depth_to_space(x: &Tensor, sh: usize, sw: usize) -> Result<Tensor> {
     x.reshape((b, co, sh, sw, h, w))?.permute((0, 1, 4, 2, 5, 3))?.reshape((b, co, h * sh, w * sw))
 }
 
-/// Repeats every channel block of `x` `st` times as diffusers' temporal
-/// factor does: channel `c` of `x` (already spatially folded, `n` channels per
-/// source channel... here per call `c * n + j`) becomes `c * st * n + it * n + j`
-/// for every `it < st`. For one frame the `st` temporal copies are identical.
+/// The temporal part of diffusers' space-to-depth for one frame: `x` holds
+/// spatially folded channels `c * n + j` (`n = sh * sw`); the result has
+/// `c * st * n + it * n + j` for every `it < st`, each a copy of `c * n + j`
+/// (the `st` folded frames are all the one input frame).
 fn repeat_temporal(x: &Tensor, st: usize, n: usize) -> Result<Tensor> {
     if st == 1 {
         return Ok(x.clone());

@@ -53,7 +53,9 @@ impl DownBlock {
     }
 }
 
-/// `LTXVideoMidBlock3d`.
+/// `LTXVideoMidBlock3d`: an optional time embedder and resnets. An up block's
+/// resnets and time embedder have the same structure and names below the
+/// block, so [`UpBlock`] holds one too.
 struct MidBlock {
     time_embedder: Option<TimeEmbedder>,
     resnets: Vec<ResnetBlock>,
@@ -168,12 +170,12 @@ impl Encoder {
     }
 }
 
-/// `LTXVideoUpBlock3d`.
+/// `LTXVideoUpBlock3d`: width-changing resnet, upsampler, then (time
+/// embedder +) resnets.
 struct UpBlock {
     conv_in: Option<ResnetBlock>,
-    time_embedder: Option<TimeEmbedder>,
     upsampler: Option<DepthToSpaceUp>,
-    resnets: Vec<ResnetBlock>,
+    resnets: MidBlock,
 }
 
 impl UpBlock {
@@ -184,17 +186,10 @@ impl UpBlock {
             // combination, which diffusers itself cannot run.
             h = c.forward(&h, None, noise)?;
         }
-        let temb = match (&self.time_embedder, t) {
-            (Some(e), Some(t)) => Some(e.forward(t)?),
-            _ => None,
-        };
         if let Some(u) = &self.upsampler {
             h = u.forward(&h)?;
         }
-        for r in &self.resnets {
-            h = r.forward(&h, temb.as_ref(), noise)?;
-        }
-        Ok(h)
+        self.resnets.forward(&h, t, noise)
     }
 }
 
@@ -243,16 +238,15 @@ impl Decoder {
             } else {
                 None
             };
-            let time_embedder = if tc { Some(TimeEmbedder::new(in_c * 4, vbi.pp("time_embedder"))?) } else { None };
             let upsampler = if scaling[i] {
                 Some(DepthToSpaceUp::new(out_c * factor[i], residual[i], factor[i], vbi.pp("upsamplers").pp(0))?)
             } else {
                 None
             };
-            let resnets = (0..layers[i + 1])
-                .map(|j| ResnetBlock::new(out_c, out_c, eps, inject[i + 1], tc, vbi.pp("resnets").pp(j)))
-                .collect::<Result<_>>()?;
-            up_blocks.push(UpBlock { conv_in, time_embedder, upsampler, resnets });
+            // diffusers sizes the up block's time embedder by its in_channels;
+            // with timestep conditioning in_c == out_c (checked above).
+            let resnets = MidBlock::new(out_c, layers[i + 1], eps, inject[i + 1], tc, vbi.clone())?;
+            up_blocks.push(UpBlock { conv_in, upsampler, resnets });
         }
         let out_width = cfg.out_channels * p * p;
         let conv_out = FrameConv::new(out_c, out_width, 3, 1, vb.pp("conv_out").pp("conv"))?;
