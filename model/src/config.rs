@@ -75,6 +75,10 @@ impl CodecConfig {
     }
 }
 
+fn one() -> f64 {
+    1.0
+}
+
 fn default_model_type() -> String {
     "worldfly".into()
 }
@@ -135,6 +139,14 @@ pub struct WorldFlyConfig {
     pub denoising_steps: usize,
     /// lambda in L = L_W + lambda L_A (paper: 1).
     pub lambda_action: f64,
+    /// Standard deviation of the action noise the sampler starts from
+    /// (tau = 1). 1 is the trained prior (the paper's sampler); below 1 is
+    /// the "temperature" knob of flow / diffusion policies: samples move
+    /// towards the mode the model predicts, trading diversity for fewer
+    /// off-table vectors (an inference choice, not the paper's; reported
+    /// separately when used). The world noise is never scaled.
+    #[serde(default = "one")]
+    pub action_noise_scale: f64,
     /// Normalisation of centred action vectors (see `flow::ActionNormalizer`).
     #[serde(default)]
     pub action_normalizer: ActionNormalizer,
@@ -177,6 +189,7 @@ impl WorldFlyConfig {
             action_vote_decay: 0.2,
             denoising_steps: 50,
             lambda_action: 1.0,
+            action_noise_scale: 1.0,
             action_normalizer: ActionNormalizer::from_table(),
             text,
             codec: CodecConfig::ConvVae(codec),
@@ -225,6 +238,7 @@ impl WorldFlyConfig {
             // `--denoising-steps` (server, sim-client) can ask for more.
             denoising_steps: 10,
             lambda_action: 1.0,
+            action_noise_scale: 1.0,
             action_normalizer: ActionNormalizer::from_table(),
             text,
             codec: CodecConfig::ConvVae(codec),
@@ -267,6 +281,7 @@ impl WorldFlyConfig {
             action_vote_decay: 0.2,
             denoising_steps: 50,
             lambda_action: 1.0,
+            action_noise_scale: 1.0,
             action_normalizer: ActionNormalizer::from_table(),
             text,
             codec,
@@ -363,6 +378,9 @@ impl WorldFlyConfig {
         }
         if self.denoising_steps == 0 {
             return Err(ModelError::config("denoising_steps", "must be at least 1"));
+        }
+        if !self.action_noise_scale.is_finite() || self.action_noise_scale < 0.0 {
+            return Err(ModelError::config("action_noise_scale", "must be a finite number >= 0"));
         }
         if !self.lambda_action.is_finite() || self.lambda_action < 0.0 {
             return Err(ModelError::config("lambda_action", "must be finite and >= 0"));

@@ -446,7 +446,7 @@ impl WorldFly {
             if cfg.variant.has_world_branch() {
                 wn.push(seeded_normal(&mut rng, &[k, c, h, w], dev)?);
             }
-            an.push(seeded_normal(&mut rng, &[k, cfg.action_dim], dev)?);
+            an.push((seeded_normal(&mut rng, &[k, cfg.action_dim], dev)? * cfg.action_noise_scale)?);
         }
         let world_noise = if wn.is_empty() { None } else { Some(Tensor::stack(&wn, 0)?) };
         let sample = euler_sample(&self.transformer, &history, &text, world_noise, Tensor::stack(&an, 0)?, steps, Exec::Infer)?;

@@ -148,3 +148,24 @@ fn save_then_load_gives_identical_plans_for_every_variant() {
         assert_eq!(worldfly_model::model_sha256(dir2.path()).unwrap(), sha, "{variant}");
     }
 }
+
+#[test]
+fn action_noise_scale_zero_makes_actions_seed_independent() {
+    // action-only: the world noise (never scaled) cannot leak into the actions.
+    let mut cfg = WorldFlyConfig::tiny().with_variant(Variant::ActionOnly);
+    let text = "fly forward along the street and turn left";
+    let seeded = WorldFly::random_init(cfg.clone(), tokenizer(), &Device::Cpu, 7).unwrap();
+    let a = seeded.plan(&[request(&cfg, text, 1, 6, false)]).unwrap();
+    let b = seeded.plan(&[request(&cfg, text, 2, 6, false)]).unwrap();
+    assert!(max_diff(&vectors(&a[0]), &vectors(&b[0])) > 1e-4, "seeds must matter at scale 1");
+
+    cfg.action_noise_scale = 0.0;
+    let zero = WorldFly::random_init(cfg.clone(), tokenizer(), &Device::Cpu, 7).unwrap();
+    let a = zero.plan(&[request(&cfg, text, 1, 6, false)]).unwrap();
+    let b = zero.plan(&[request(&cfg, text, 2, 6, false)]).unwrap();
+    assert_eq!(max_diff(&vectors(&a[0]), &vectors(&b[0])), 0.0);
+
+    cfg.action_noise_scale = -1.0;
+    let err = cfg.validate().unwrap_err().to_string();
+    assert!(err.contains("action_noise_scale"), "{err}");
+}
