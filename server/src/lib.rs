@@ -31,7 +31,7 @@ use tokio_stream::wrappers::TcpListenerStream;
 use tonic::transport::{Identity, Server, ServerTlsConfig};
 use worldfly_proto::v1::planner_server::PlannerServer;
 
-pub use args::ServerArgs;
+pub use args::{ServerArgs, DEFAULT_MODEL_DIR};
 use batcher::{BatchConfig, Batcher};
 use service::{PlannerService, ReadyState};
 
