@@ -120,14 +120,10 @@ pub fn export(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::citygen::{generate, CityParams};
 
     #[test]
     fn export_is_openfly_shaped_and_deterministic() {
-        let p = CityParams { size: [300.0, 300.0], landmarks: 2, ..CityParams::default() };
-        let maps = vec![generate("d-a", 21, &p), generate("d-hard", 22, &p)];
-        let mut b = Benchmark::from_maps(maps, "d-hard", 2, 2).unwrap();
-        b.sampling.max_route = 120.0;
+        let b = crate::splits::two_map_test_benchmark("d");
         let eps = b.generate(Split::Hard, 0, 2).unwrap();
         let cam = CameraParams { width: 32, height: 24, hfov_deg: 90.0 };
         let (d1, d2) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());

@@ -468,11 +468,9 @@ pub fn run_split_name(run_dir: &Path) -> Result<String, ReportError> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::citygen::{generate, CityParams};
     use crate::episodes::Split;
     use crate::eval::{run_split, EvalConfig, EvalRun};
     use crate::policy::ExpertPolicy;
-    use crate::splits::Benchmark;
 
     #[test]
     fn clipping_keeps_the_inside_part() {
@@ -500,10 +498,7 @@ mod tests {
 
     #[test]
     fn a_two_episode_expert_run_gets_maps_a_chart_and_a_linked_report() {
-        let p = CityParams { size: [300.0, 300.0], landmarks: 2, ..CityParams::default() };
-        let maps = vec![generate("r-a", 21, &p), generate("r-hard", 22, &p)];
-        let mut b = Benchmark::from_maps(maps, "r-hard", 2, 2).unwrap();
-        b.sampling.max_route = 120.0;
+        let b = crate::splits::two_map_test_benchmark("r");
         let eps = b.generate(Split::Hard, 0, 2).unwrap();
         let run_dir = tempfile::tempdir().unwrap();
         let world = |e: &Episode| b.context(&e.map).map(|c| (c.kinematics(), None));

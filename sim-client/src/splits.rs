@@ -320,6 +320,20 @@ pub fn overlapping(a: &[Episode], b: &[Episode]) -> bool {
     a.iter().any(|x| b.iter().any(|y| too_close(x, y)))
 }
 
+/// A two-map benchmark (`{prefix}-a` for training, `{prefix}-hard` held out,
+/// 300 m square, routes up to 120 m) for module tests that need a few real
+/// episodes quickly (datagen, report).
+#[cfg(test)]
+pub(crate) fn two_map_test_benchmark(prefix: &str) -> Benchmark {
+    use crate::citygen::{generate, CityParams};
+    let p = CityParams { size: [300.0, 300.0], landmarks: 2, ..CityParams::default() };
+    let hard = format!("{prefix}-hard");
+    let maps = vec![generate(&format!("{prefix}-a"), 21, &p), generate(&hard, 22, &p)];
+    let mut b = Benchmark::from_maps(maps, &hard, 2, 2).unwrap();
+    b.sampling.max_route = 120.0;
+    b
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
