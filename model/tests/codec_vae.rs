@@ -4,6 +4,7 @@
 use candle_core::{DType, Device, Tensor, D};
 use candle_nn::{Optimizer, ParamsAdamW, VarBuilder, VarMap};
 use rand::SeedableRng;
+use worldfly_model::checkpoint::seeded_var_builder;
 use rand_chacha::ChaCha8Rng;
 use worldfly_model::codec::{
     psnr, ConvVae, ConvVaeConfig, ConvVaeConfigError, FrameCodec, LatentStats, CONV_VAE_NAME,
@@ -13,7 +14,8 @@ use worldfly_model::codec::{
 /// A fresh tiny VAE with its VarMap (weights under `vae.`).
 fn fresh(cfg: ConvVaeConfig) -> (VarMap, ConvVae) {
     let varmap = VarMap::new();
-    let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
+    // Seeded: the overfit thresholds must not depend on candle's unseeded init.
+    let vb = seeded_var_builder(&varmap, 3, &Device::Cpu);
     let vae = ConvVae::new(cfg, vb.pp(CONV_VAE_PREFIX)).expect("build VAE");
     (varmap, vae)
 }
