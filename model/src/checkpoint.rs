@@ -19,7 +19,6 @@ use candle_nn::var_builder::SimpleBackend;
 use candle_nn::{Init, VarBuilder, VarMap};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use rand_distr::StandardNormal;
 use sha2::{Digest, Sha256};
 
 use crate::error::ModelError;
@@ -157,45 +156,42 @@ fn collect_files(root: &Path, dir: &Path, out: &mut Vec<String>) -> Result<(), M
     Ok(())
 }
 
-/// A `VarMap` whose new variables are drawn from a seeded ChaCha8 stream
-/// (candle's CPU RNG cannot be seeded), so a model built through
-/// [`seeded_var_builder`] has the same weights on every run. Each variable's
-/// stream is seeded by `seed` and the FNV-1a hash of its name, so adding a
-/// layer does not change the others. Honours every `candle_nn::Init` the
-/// layers ask for (constant, uniform, normal, Kaiming).
+/// A `VarMap` whose new variables are drawn from seeded ChaCha8 streams
+/// (candle's own initialisers use the CPU's unseeded generator), so a model
+/// built through [`seeded_var_builder`] has the same weights on every run and
+/// every machine. Each variable's values come from the base generator moved to
+/// the stream numbered by the first 8 bytes of the SHA-256 of its name, so the
+/// order in which modules are built does not matter and adding a layer does
+/// not change the others. Honours every `candle_nn::Init` exactly as candle
+/// defines it (constant, uniform, normal, Kaiming); normals by Box-Muller.
 struct SeededVarMap {
     varmap: VarMap,
-    seed: u64,
+    base: ChaCha8Rng,
 }
 
-fn fnv1a(name: &str) -> u64 {
-    name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3))
-}
-
-fn seeded_init(init: &Init, shape: &Shape, rng: &mut ChaCha8Rng, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+fn seeded_init(init: &Init, shape: &Shape, rng: &mut ChaCha8Rng) -> Vec<f32> {
     let n = shape.elem_count();
-    let uniform = |rng: &mut ChaCha8Rng, lo: f64, up: f64| -> Vec<f32> {
-        (0..n).map(|_| (lo + (up - lo) * rng.random::<f64>()) as f32).collect()
+    let normal = |rng: &mut ChaCha8Rng| -> f64 {
+        let u1: f64 = 1.0 - rng.random::<f64>();
+        let u2: f64 = rng.random::<f64>();
+        (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
     };
-    let normal = |rng: &mut ChaCha8Rng, mean: f64, std: f64| -> Vec<f32> {
-        (0..n).map(|_| (mean + std * rng.sample::<f64, _>(StandardNormal)) as f32).collect()
-    };
-    let data = match init {
-        Init::Const(c) => vec![*c as f32; n],
-        Init::Uniform { lo, up } => uniform(rng, *lo, *up),
-        Init::Randn { mean, stdev } => normal(rng, *mean, *stdev),
+    let uniform = |rng: &mut ChaCha8Rng, lo: f64, up: f64| lo + (up - lo) * rng.random::<f64>();
+    match *init {
+        Init::Const(c) => vec![c as f32; n],
+        Init::Randn { mean, stdev } => (0..n).map(|_| (mean + stdev * normal(rng)) as f32).collect(),
+        Init::Uniform { lo, up } => (0..n).map(|_| uniform(rng, lo, up) as f32).collect(),
         Init::Kaiming { dist, fan, non_linearity } => {
             let std = non_linearity.gain() / (fan.for_shape(shape) as f64).sqrt();
             match dist {
                 NormalOrUniform::Uniform => {
                     let bound = 3f64.sqrt() * std;
-                    uniform(rng, -bound, bound)
+                    (0..n).map(|_| uniform(rng, -bound, bound) as f32).collect()
                 }
-                NormalOrUniform::Normal => normal(rng, 0.0, std),
+                NormalOrUniform::Normal => (0..n).map(|_| (std * normal(rng)) as f32).collect(),
             }
         }
-    };
-    Tensor::from_vec(data, shape.clone(), &Device::Cpu)?.to_dtype(dtype)?.to_device(dev)
+    }
 }
 
 impl SimpleBackend for SeededVarMap {
@@ -207,8 +203,13 @@ impl SimpleBackend for SeededVarMap {
             }
             return Ok(var.as_tensor().clone());
         }
-        let mut rng = ChaCha8Rng::seed_from_u64(self.seed ^ fnv1a(name));
-        let var = Var::from_tensor(&seeded_init(&h, &s, &mut rng, dtype, dev)?)?;
+        let digest = Sha256::digest(name.as_bytes());
+        let mut key = [0u8; 8];
+        key.copy_from_slice(&digest[..8]);
+        let mut rng = self.base.clone();
+        rng.set_stream(u64::from_le_bytes(key));
+        let values = seeded_init(&h, &s, &mut rng);
+        let var = Var::from_tensor(&Tensor::from_vec(values, s, &Device::Cpu)?.to_dtype(dtype)?.to_device(dev)?)?;
         let t = var.as_tensor().clone();
         data.insert(name.to_string(), var);
         Ok(t)
@@ -223,10 +224,16 @@ impl SimpleBackend for SeededVarMap {
     }
 }
 
-/// A `VarBuilder` that creates its variables in `varmap` with seeded,
-/// reproducible initial values (the trainer's and the tests' deterministic init).
+/// A `VarBuilder` that creates its f32 variables in `varmap` with seeded,
+/// reproducible initial values (the tests' and benchmarks' deterministic init).
 pub fn seeded_var_builder(varmap: &VarMap, seed: u64, device: &Device) -> VarBuilder<'static> {
-    VarBuilder::from_backend(Box::new(SeededVarMap { varmap: varmap.clone(), seed }), DType::F32, device.clone())
+    seeded_var_builder_from(varmap, ChaCha8Rng::seed_from_u64(seed), device)
+}
+
+/// [`seeded_var_builder`] with the base generator given (the trainer derives
+/// it from its run seed and a purpose stream).
+pub fn seeded_var_builder_from(varmap: &VarMap, base: ChaCha8Rng, device: &Device) -> VarBuilder<'static> {
+    VarBuilder::from_backend(Box::new(SeededVarMap { varmap: varmap.clone(), base }), DType::F32, device.clone())
 }
 
 #[cfg(test)]

@@ -32,6 +32,16 @@ use crate::flow::{decode_actions, euler_sample, seeded_normal, PlannedAction};
 use crate::text::{InstructionTokenizer, T5TextEncoder, TokenizedInstruction};
 use crate::transformer::{DualBranchTransformer, Exec};
 
+/// Sentences the tokenizer of an untrained model ([`WorldFly::write_untrained`])
+/// is fitted on.
+pub const UNTRAINED_CORPUS: &[&str] = &[
+    "Fly forward past the red tower and turn left at the second intersection.",
+    "Turn right at the glass rotunda, then continue straight to the end of the street.",
+    "Go up and move forward until you reach the yellow building on your left.",
+    "Follow the street, take the first right and stop near the tall tower.",
+    "Head towards the blue landmark, turn left at the junction and land at the corner.",
+];
+
 /// Requests asking for more Euler steps than this are refused (a sanity cap;
 /// the server applies its own, usually lower).
 pub const MAX_DENOISING_STEPS: usize = 1000;
@@ -217,6 +227,19 @@ impl WorldFly {
         let mut model = Self::build(cfg, tokenizer, vb, device)?;
         model.varmap = Some(varmap);
         Ok(model)
+    }
+
+    /// Writes a loadable model directory of `cfg` with seeded random weights
+    /// ([`WorldFly::random_init`]) and a tokenizer fitted on a few
+    /// instruction-like sentences ([`UNTRAINED_CORPUS`]): a real model that
+    /// has learned nothing. What `worldfly-model init`, the benchmarks, the
+    /// deploy checks and the end-to-end tests serve.
+    pub fn write_untrained(dir: &Path, mut cfg: WorldFlyConfig, seed: u64) -> Result<(), ModelError> {
+        let corpus: Vec<String> = UNTRAINED_CORPUS.iter().map(|s| s.to_string()).collect();
+        let tokenizer = InstructionTokenizer::train(&corpus, 120, 0).map_err(|e| ModelError::file(dir.join(TOKENIZER_FILE), e))?;
+        cfg.text.vocab_size = cfg.text.vocab_size.max(tokenizer.vocab_size());
+        std::fs::create_dir_all(dir).map_err(|e| ModelError::file(dir, e))?;
+        Self::random_init(cfg, tokenizer, &Device::Cpu, seed)?.save(dir)
     }
 
     /// Writes a model directory (`config.json`, `tokenizer.json`,

@@ -6,8 +6,11 @@
 //! - [`action`]: the 10 navigation primitives, their 8-dim vectors and the
 //!   floor-and-match decoding rule. Both the model side (server, trainer) and the
 //!   simulator side (sim-client) use this one table, so they agree exactly.
+//! - [`frame`]: wire frames (RGB8 / PNG / JPEG) to and from RGB images, with
+//!   errors that name the field.
 
 pub mod action;
+pub mod frame;
 
 /// Code generated from `worldfly/v1/planner.proto`.
 pub mod v1 {

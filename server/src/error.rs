@@ -63,3 +63,9 @@ mod tests {
         assert_eq!(Status::from(PlanError::Internal("nan".into())).code(), Code::Internal);
     }
 }
+
+impl From<worldfly_proto::frame::FrameError> for PlanError {
+    fn from(e: worldfly_proto::frame::FrameError) -> Self {
+        PlanError::InvalidArgument { field: e.field, problem: e.problem }
+    }
+}

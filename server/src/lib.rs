@@ -2,7 +2,8 @@
 //!
 //! Module map:
 //! - [`args`]: flags (each also an environment variable).
-//! - [`validate`] + [`frames`]: wire request -> validated job, errors naming the field.
+//! - [`validate`]: wire request -> validated job (frames decoded by
+//!   `worldfly_proto::frame`), errors naming the field.
 //! - [`batcher`]: bounded queue + the dedicated model thread that runs batches.
 //! - [`engine`]: the WorldFly model behind the batcher's `Backend` trait, with
 //!   the instruction-embedding and frame-latent caches.
@@ -18,7 +19,6 @@ pub mod auth;
 pub mod batcher;
 pub mod engine;
 pub mod error;
-pub mod frames;
 pub mod metrics;
 pub mod service;
 pub mod validate;

@@ -12,8 +12,9 @@ use tonic::{Request, Response, Status};
 use tracing::Instrument;
 use worldfly_proto::{
     action::decode_action,
+    frame::png_frame,
     v1::{
-        planner_server::Planner, Action, ActionPrimitive, Frame, FrameEncoding, InfoRequest, InfoResponse, PlanRequest,
+        planner_server::Planner, Action, ActionPrimitive, Frame, InfoRequest, InfoResponse, PlanRequest,
         PlanResponse, Timing,
     },
 };
@@ -21,7 +22,6 @@ use worldfly_proto::{
 use crate::{
     batcher::{Batcher, PlanResult},
     error::PlanError,
-    frames::encode_png,
     metrics as m,
     validate::{validate, Limits},
 };
@@ -100,15 +100,8 @@ impl PlannerService {
             tokio::task::spawn_blocking(move || {
                 future_frames
                     .iter()
-                    .map(|img| {
-                        Ok(Frame {
-                            width: img.width(),
-                            height: img.height(),
-                            encoding: FrameEncoding::Png as i32,
-                            data: encode_png(img).map_err(|e| PlanError::Internal(format!("PNG encoding: {e}")))?,
-                        })
-                    })
-                    .collect::<Result<Vec<_>, PlanError>>()
+                    .map(|img| png_frame(img).map_err(|e| PlanError::Internal(format!("PNG encoding: {e}"))))
+                    .collect::<Result<Vec<Frame>, PlanError>>()
             })
             .await
             .map_err(|e| PlanError::Internal(format!("PNG task failed: {e}")))??

@@ -6,7 +6,9 @@ use sha2::{Digest, Sha256};
 use worldfly_model::preprocess::resize_to_model;
 use worldfly_proto::v1::PlanRequest;
 
-use crate::{error::PlanError, frames::decode_frame};
+use worldfly_proto::frame::decode_frame;
+
+use crate::error::PlanError;
 
 /// What a request may ask for, from the model config and the server flags.
 #[derive(Debug, Clone)]

@@ -4,7 +4,7 @@
 use std::process::Command;
 use std::time::Duration;
 
-use worldfly_model::{plan::WorldFly, text::InstructionTokenizer, Variant, WorldFlyConfig};
+use worldfly_model::{plan::WorldFly, Variant, WorldFlyConfig};
 use worldfly_server::ServerArgs;
 
 fn probe(url: &str, wait: &str) -> std::process::Output {
@@ -17,14 +17,8 @@ fn probe(url: &str, wait: &str) -> std::process::Output {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn probe_reports_serving_then_gone() {
     let dir = tempfile::tempdir().unwrap();
-    let corpus: Vec<String> = ["fly forward and turn left at the tower", "turn right and stop at the corner"]
-        .iter()
-        .map(|s| s.to_string())
-        .collect();
-    let tokenizer = InstructionTokenizer::train(&corpus, 60, 0).unwrap();
-    let mut cfg = WorldFlyConfig::preset("tiny").unwrap().with_variant(Variant::ActionOnly);
-    cfg.text.vocab_size = cfg.text.vocab_size.max(tokenizer.vocab_size());
-    WorldFly::random_init(cfg, tokenizer, &candle_core::Device::Cpu, 1).unwrap().save(dir.path()).unwrap();
+    let cfg = WorldFlyConfig::preset("tiny").unwrap().with_variant(Variant::ActionOnly);
+    WorldFly::write_untrained(dir.path(), cfg, 1).unwrap();
 
     let mut args = ServerArgs::for_model(dir.path());
     args.addr = "127.0.0.1:0".parse().unwrap();

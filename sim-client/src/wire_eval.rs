@@ -27,7 +27,8 @@ use std::sync::mpsc;
 use image::RgbImage;
 use tokio::runtime::Handle;
 use worldfly_proto::action::{decode_action, Primitive, ACTION_DIM};
-use worldfly_proto::v1::{Frame, FrameEncoding, InfoResponse, PlanOptions, PlanRequest, PlanResponse};
+use worldfly_proto::frame::{decode_frame, rgb8_frame};
+use worldfly_proto::v1::{InfoResponse, PlanOptions, PlanRequest, PlanResponse};
 
 use crate::episodes::{stream_seed, Episode};
 use crate::eval::{write_summary_with, Camera, EpisodeRunner, EvalConfig, EvalError, ProgressFn, RecordFile};
@@ -39,6 +40,10 @@ use crate::pose::Pose;
 use crate::remote::{check_info, check_same_model, RemoteError, Requirements, ServerPool};
 use crate::uav::{Kinematics, StepOutcome};
 use crate::voting::ActionVoter;
+
+/// Largest side accepted for an imagined frame from the server (the paper's
+/// frames are 224 pixels; anything far beyond is a broken server).
+const MAX_IMAGINED_SIDE: u32 = 4096;
 
 /// How the server policy plays an episode.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -334,11 +339,6 @@ fn play_episode(
     Ok(Some(record))
 }
 
-/// A simulator frame as raw RGB8 (no encode cost; 147 KiB at 224x224).
-pub fn rgb8_frame(img: &RgbImage) -> Frame {
-    Frame { width: img.width(), height: img.height(), encoding: FrameEncoding::Rgb8 as i32, data: img.as_raw().clone() }
-}
-
 /// The response's action vectors, checked against the protocol.
 fn chunk_vectors(response: &PlanResponse, chunk: usize) -> Result<Vec<[f32; ACTION_DIM]>, String> {
     if response.actions.len() != chunk {
@@ -354,25 +354,6 @@ fn chunk_vectors(response: &PlanResponse, chunk: usize) -> Result<Vec<[f32; ACTI
             })
         })
         .collect()
-}
-
-/// Decode a wire frame to RGB8, checking its stated size.
-pub fn frame_to_rgb(frame: &Frame) -> Result<RgbImage, String> {
-    let img = match FrameEncoding::try_from(frame.encoding) {
-        Ok(FrameEncoding::Rgb8) => RgbImage::from_raw(frame.width, frame.height, frame.data.clone())
-            .ok_or_else(|| format!("{} bytes of RGB8 for {}x{}", frame.data.len(), frame.width, frame.height))?,
-        Ok(FrameEncoding::Png) => image::load_from_memory_with_format(&frame.data, image::ImageFormat::Png)
-            .map_err(|e| format!("PNG: {e}"))?
-            .to_rgb8(),
-        Ok(FrameEncoding::Jpeg) => image::load_from_memory_with_format(&frame.data, image::ImageFormat::Jpeg)
-            .map_err(|e| format!("JPEG: {e}"))?
-            .to_rgb8(),
-        _ => return Err(format!("unsupported encoding {}", frame.encoding)),
-    };
-    if img.dimensions() != (frame.width, frame.height) {
-        return Err(format!("decodes to {}x{} but says {}x{}", img.width(), img.height(), frame.width, frame.height));
-    }
-    Ok(img)
 }
 
 /// Score the imagined frames of one step: frame k (1-based) against the frame
@@ -400,7 +381,7 @@ fn imagination_step(
         .future_frames
         .iter()
         .enumerate()
-        .map(|(k, f)| frame_to_rgb(f).map_err(|e| format!("PlanResponse.future_frames[{k}]: {e}")))
+        .map(|(k, f)| decode_frame(f, &format!("PlanResponse.future_frames[{k}]"), MAX_IMAGINED_SIDE).map_err(|e| e.to_string()))
         .collect::<Result<_, _>>()?;
     let mut rendered = Vec::with_capacity(imagined.len());
     for (k, (v, frame)) in vectors.iter().zip(&imagined).enumerate() {
@@ -421,7 +402,7 @@ fn imagination_step(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use worldfly_proto::v1::Action;
+    use worldfly_proto::v1::{Action, Frame};
 
     #[test]
     fn plan_seeds_are_fixed_and_distinct() {
@@ -448,20 +429,6 @@ mod tests {
         assert!(e.contains("PlanResponse.actions has 3"), "{e}");
         let e = chunk_vectors(&response(&[v.clone(), v.clone(), vec![1.0; 7], v]), 4).unwrap_err();
         assert!(e.contains("actions[2].vector has 7"), "{e}");
-    }
-
-    #[test]
-    fn frames_round_trip_and_bad_ones_are_named() {
-        let img = RgbImage::from_fn(5, 4, |x, y| image::Rgb([x as u8 * 40, y as u8 * 50, 7]));
-        let f = rgb8_frame(&img);
-        assert_eq!(frame_to_rgb(&f).unwrap(), img);
-        let mut png = Vec::new();
-        img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png).unwrap();
-        let p = Frame { encoding: FrameEncoding::Png as i32, data: png, ..f.clone() };
-        assert_eq!(frame_to_rgb(&p).unwrap(), img);
-        assert!(frame_to_rgb(&Frame { width: 6, ..p.clone() }).unwrap_err().contains("says 6x4"));
-        assert!(frame_to_rgb(&Frame { data: vec![1, 2], ..f.clone() }).is_err());
-        assert!(frame_to_rgb(&Frame { encoding: 0, ..f }).unwrap_err().contains("encoding"));
     }
 
     /// A camera whose frame is a flat colour given by the x position.

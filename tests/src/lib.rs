@@ -11,14 +11,6 @@ use worldfly_server::{RunningServer, ServerArgs};
 
 pub use tonic_health::pb::health_check_response::ServingStatus;
 
-/// Sentences the test tokenizer is trained on.
-const CORPUS: &[&str] = &[
-    "Fly forward past the red tower and turn left at the second intersection.",
-    "Turn right at the glass rotunda, then continue straight to the end of the street.",
-    "Go up and move forward until you reach the yellow building on your left.",
-    "Follow the street, take the first right and stop near the tall tower.",
-    "Head towards the blue landmark, turn left at the junction and land at the corner.",
-];
 
 /// A `tiny`-preset WorldFly model (`variant`) with random weights (seeded) and
 /// a tokenizer trained on a few sentences, written to a temporary directory
@@ -29,22 +21,16 @@ pub fn tiny_model_dir_with(variant: worldfly_model::Variant) -> tempfile::TempDi
     dir
 }
 
-/// Write a model directory of `preset` with seeded random weights and a
-/// tokenizer trained on a few sentences: a real, loadable model that has
-/// learned nothing (for tests, benchmarks and the deploy checks).
+/// Write a model directory of `preset` with seeded random weights
+/// ([`worldfly_model::plan::WorldFly::write_untrained`]).
 pub fn write_random_model_dir(
     dir: &Path,
     preset: &str,
     variant: worldfly_model::Variant,
     seed: u64,
 ) -> Result<(), Box<dyn std::error::Error>> {
-    use worldfly_model::{plan::WorldFly, text::InstructionTokenizer, WorldFlyConfig};
-    let corpus: Vec<String> = CORPUS.iter().map(|s| s.to_string()).collect();
-    let tokenizer = InstructionTokenizer::train(&corpus, 120, 0)?;
-    let mut cfg = WorldFlyConfig::preset(preset)?.with_variant(variant);
-    cfg.text.vocab_size = cfg.text.vocab_size.max(tokenizer.vocab_size());
-    let model = WorldFly::random_init(cfg, tokenizer, &candle_core::Device::Cpu, seed)?;
-    model.save(dir)?;
+    let cfg = worldfly_model::WorldFlyConfig::preset(preset)?.with_variant(variant);
+    worldfly_model::plan::WorldFly::write_untrained(dir, cfg, seed)?;
     Ok(())
 }
 

@@ -8,7 +8,7 @@ use worldfly_model::codec::{ConvVae, CONV_VAE_PREFIX};
 use worldfly_model::config::CodecConfig;
 use worldfly_model::flow::{flow_matching_loss, FlowNoise, FlowTargets};
 use worldfly_trainer::data::{rng_for, Stream};
-use worldfly_trainer::init::SeededVarMap;
+use worldfly_trainer::init::seeded_var_builder;
 use worldfly_trainer::pipeline::{model_config, Policy};
 
 fn rss_mb() -> f64 {
@@ -28,7 +28,7 @@ fn main() -> anyhow::Result<()> {
     let cfg = model_config(&preset, worldfly_model::transformer::Variant::WorldFly)?;
     if let CodecConfig::ConvVae(vc) = cfg.codec.clone() {
         let vm = VarMap::new();
-        let vae = ConvVae::new(vc.clone(), SeededVarMap::var_builder(&vm, 1, DType::F32, &dev).pp(CONV_VAE_PREFIX))?;
+        let vae = ConvVae::new(vc.clone(), seeded_var_builder(&vm, 1, &dev).pp(CONV_VAE_PREFIX))?;
         let [h, w] = vc.image_size;
         let frames = Tensor::rand(0f32, 1f32, (vae_batch, 3, h, w), &dev)?;
         for i in 0..3 {

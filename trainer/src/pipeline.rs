@@ -34,7 +34,7 @@ use crate::cache::{self, LatentStore};
 use crate::checkpoint;
 use crate::data::{frames_to_tensor, load_frame, rng_for, BatchSampler, DataCursor, Dataset, SampleRef, Stream};
 use crate::error::{Result, TrainerError};
-use crate::init::SeededVarMap;
+use crate::init::seeded_var_builder;
 use crate::optim::{clip_grad_norm, AdamW, AdamWConfig, LrSchedule};
 use crate::report::{self, LogEntry};
 
@@ -199,11 +199,11 @@ pub struct Policy {
 }
 
 impl Policy {
-    /// Fresh weights drawn from `seed` ([`SeededVarMap`]: candle's own
+    /// Fresh weights drawn from `seed` ([`seeded_var_builder`]: candle's own
     /// initialisers are unseeded).
     pub fn new(cfg: &WorldFlyConfig, device: &Device, seed: u64) -> Result<Self> {
         let varmap = VarMap::new();
-        let vb = SeededVarMap::var_builder(&varmap, seed, DType::F32, device);
+        let vb = seeded_var_builder(&varmap, seed, device);
         let text = T5TextEncoder::new(&cfg.text, vb.pp(mckpt::TEXT_PREFIX))?;
         let denoiser = DualBranchTransformer::new(&cfg.dual_branch(), vb.pp(mckpt::TRANSFORMER_PREFIX))?;
         Ok(Self { varmap, text, denoiser })
@@ -417,7 +417,7 @@ fn fit_vae(rc: &RunConfig, vae_cfg: &worldfly_model::codec::ConvVaeConfig, ds: &
     use rand::Rng;
     let [h, w] = vae_cfg.image_size;
     let varmap = VarMap::new();
-    let vb = SeededVarMap::var_builder(&varmap, rc.seed ^ 0x5641_4500, DType::F32, device);
+    let vb = seeded_var_builder(&varmap, rc.seed ^ 0x5641_4500, device);
     let vae = ConvVae::new(vae_cfg.clone(), vb.pp(CONV_VAE_PREFIX))?;
     let named: Vec<(String, Var)> = {
         let trainable = vae.trainable_vars(&varmap)?;

@@ -23,7 +23,7 @@ use clap::{Parser, Subcommand};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use worldfly_model::flow::{flow_matching_loss, seeded_normal, ActionNormalizer, FlowNoise, FlowTargets};
-use worldfly_model::text::{InstructionTokenizer, T5TextEncoder};
+use worldfly_model::text::T5TextEncoder;
 use worldfly_model::transformer::{DualBranchTransformer, Exec};
 use worldfly_model::{FrameInput, Instruction, PlanInput, Rgb8Image, Variant, WorldFly, WorldFlyConfig};
 use worldfly_proto::action::Primitive;
@@ -68,6 +68,9 @@ enum Cmd {
     Init {
         #[arg(long)]
         preset: String,
+        /// worldfly, no-coupling or action-only.
+        #[arg(long, default_value = "worldfly")]
+        variant: String,
         #[arg(long)]
         out: std::path::PathBuf,
         #[arg(long, default_value_t = 0)]
@@ -158,21 +161,6 @@ fn params(preset: &str, variant: &str) -> Result<()> {
     Ok(())
 }
 
-fn bench_tokenizer() -> Result<InstructionTokenizer> {
-    let words = [
-        "fly", "forward", "along", "the", "street", "turn", "left", "right", "at", "second", "intersection", "go",
-        "up", "above", "red", "building", "then", "move", "down", "stop", "near", "tall", "tower", "follow", "road",
-        "until", "park", "crossing", "blue", "glass", "roof", "after", "passing",
-    ];
-    let mut rng = ChaCha8Rng::seed_from_u64(0);
-    let corpus: Vec<String> = (0..200)
-        .map(|_| {
-            (0..12).map(|_| words[rand::Rng::random_range(&mut rng, 0..words.len())]).collect::<Vec<_>>().join(" ")
-        })
-        .collect();
-    Ok(InstructionTokenizer::train(&corpus, 200, 0)?)
-}
-
 fn matmul_gflops(n: usize, iters: usize) -> Result<f64> {
     let dev = Device::Cpu;
     let a = Tensor::randn(0f32, 1.0, (n, n), &dev)?;
@@ -224,7 +212,7 @@ fn bench(preset: &str, variant: &str, iters: usize, batch: usize) -> Result<()> 
     // Benchmark what the server runs: a model loaded from a directory (frozen
     // weights, which keep the contiguous transposed copies of `Linear`).
     let dir = std::env::temp_dir().join(format!("worldfly-bench-{}", std::process::id()));
-    WorldFly::random_init(cfg.clone(), bench_tokenizer()?, &dev, 0)?.save(&dir)?;
+    WorldFly::write_untrained(&dir, cfg.clone(), 0)?;
     let model = WorldFly::load(&dir, &dev)?;
     let _ = std::fs::remove_dir_all(&dir);
     let instruction = "fly forward along the street and turn left at the second intersection then stop near the tall tower";
@@ -439,14 +427,11 @@ fn main() -> Result<()> {
             }
             bench(&preset, &variant, iters, batch)
         }
-        Cmd::Init { preset, out, seed } => {
+        Cmd::Init { preset, variant, out, seed } => {
             let t = Instant::now();
-            let tokenizer = bench_tokenizer()?;
-            let mut cfg = WorldFlyConfig::preset(&preset)?;
-            cfg.text.vocab_size = cfg.text.vocab_size.max(tokenizer.vocab_size());
-            std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
-            WorldFly::random_init(cfg, tokenizer, &Device::Cpu, seed)?.save(&out)?;
-            println!("wrote {} (preset {preset}, seed {seed}) in {:.1} s", out.display(), t.elapsed().as_secs_f64());
+            let cfg = WorldFlyConfig::preset(&preset)?.with_variant(variant.parse()?);
+            WorldFly::write_untrained(&out, cfg, seed)?;
+            println!("wrote {} (preset {preset}, variant {variant}, seed {seed}) in {:.1} s", out.display(), t.elapsed().as_secs_f64());
             Ok(())
         }
         Cmd::ImportLtxVae { diffusers, model } => {
