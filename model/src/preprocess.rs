@@ -14,15 +14,27 @@ pub fn resize_to_model(image: RgbImage, width: u32, height: u32) -> RgbImage {
     }
 }
 
-/// Give candle's CPU matmul an explicit thread count: with
-/// `RAYON_NUM_THREADS` unset it re-derives the count (parsing /proc/cpuinfo)
-/// on every call. Call it at the top of `main`, before any thread exists,
-/// because it sets an environment variable. A value the user set is kept.
-pub fn pin_cpu_threads() {
-    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
-        let n = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
-        std::env::set_var("RAYON_NUM_THREADS", n.to_string());
-    }
+/// Threads per CPU matmul when nobody says otherwise: one. Measured on the
+/// 2-core machine (`worldfly-model bench --preset small`, 15 Dec): a small
+/// denoising step at batch 1 takes 29 ms with one thread and 84-112 ms with
+/// two (gemm's thread hand-off costs more than it saves at these shapes),
+/// and a trainer step is ~1.4x faster with one; a second core then serves
+/// the runtime, a second trainer or the simulator. Raise it for the `paper`
+/// preset's large matrices.
+pub const DEFAULT_MATMUL_THREADS: usize = 1;
+
+/// `RAYON_NUM_THREADS` if set to a positive number, else
+/// [`DEFAULT_MATMUL_THREADS`].
+pub fn matmul_threads_from_env() -> usize {
+    std::env::var("RAYON_NUM_THREADS").ok().and_then(|v| v.parse().ok()).filter(|&n| n > 0).unwrap_or(DEFAULT_MATMUL_THREADS)
+}
+
+/// Give candle's CPU matmul (and rayon's global pool) `n` threads by setting
+/// `RAYON_NUM_THREADS`, which candle reads on every matmul (and, unset,
+/// re-derives from /proc/cpuinfo each time). Call it at the top of `main`,
+/// before any other thread exists, because it sets an environment variable.
+pub fn pin_cpu_threads(n: usize) {
+    std::env::set_var("RAYON_NUM_THREADS", n.max(1).to_string());
 }
 
 #[cfg(test)]

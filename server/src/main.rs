@@ -4,13 +4,13 @@ use clap::Parser;
 use worldfly_server::{init_logging, start, ServerArgs};
 
 fn main() -> anyhow::Result<()> {
+    let args = ServerArgs::parse();
     // Before any thread exists: it sets an environment variable.
-    worldfly_model::preprocess::pin_cpu_threads();
-    tokio::runtime::Builder::new_multi_thread().enable_all().build()?.block_on(serve())
+    worldfly_model::preprocess::pin_cpu_threads(args.matmul_threads);
+    tokio::runtime::Builder::new_multi_thread().enable_all().build()?.block_on(serve(args))
 }
 
-async fn serve() -> anyhow::Result<()> {
-    let args = ServerArgs::parse();
+async fn serve(args: ServerArgs) -> anyhow::Result<()> {
     init_logging(args.log_format);
     let server = start(args).await?;
     // Scripts and tests read these lines to find the bound ports.

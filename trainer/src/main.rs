@@ -103,6 +103,11 @@ struct Args {
     /// Hide the progress bars.
     #[arg(long)]
     no_progress: bool,
+    /// Threads per CPU matmul (sets RAYON_NUM_THREADS). One is ~1.4x faster
+    /// than two for the small preset on 2 cores, and leaves a core for a
+    /// second trainer (two in parallel nearly double the throughput).
+    #[arg(long, env = "RAYON_NUM_THREADS", default_value_t = worldfly_model::preprocess::DEFAULT_MATMUL_THREADS)]
+    matmul_threads: usize,
     /// Testing aid: stop abruptly after this many updates (no checkpoint, no
     /// model directory), as a kill -9 would.
     #[arg(long, hide = true)]
@@ -110,11 +115,13 @@ struct Args {
 }
 
 fn main() -> anyhow::Result<()> {
+    let a = Args::parse();
+    // Before any other thread exists: it sets an environment variable.
+    worldfly_model::preprocess::pin_cpu_threads(a.matmul_threads);
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
         .with_writer(std::io::stderr)
         .init();
-    let a = Args::parse();
     let d = PresetDefaults::for_preset(&a.preset)?;
     let variant: Variant = a.variant.parse()?;
     let rc = RunConfig {

@@ -412,7 +412,7 @@ fn bench_codec(version: &str, size: usize, batch: usize, iters: usize) -> Result
 }
 
 fn main() -> Result<()> {
-    worldfly_model::preprocess::pin_cpu_threads();
+    worldfly_model::preprocess::pin_cpu_threads(worldfly_model::preprocess::matmul_threads_from_env());
     let cli = Cli::parse();
     match cli.cmd {
         Cmd::Params { preset, variant } => params(&preset, &variant),
