@@ -14,27 +14,26 @@ pub fn resize_to_model(image: RgbImage, width: u32, height: u32) -> RgbImage {
     }
 }
 
-/// Threads per CPU matmul when nobody says otherwise: one. Measured on the
-/// 2-core machine (`worldfly-model bench --preset small`, 15 Dec): a small
-/// denoising step at batch 1 takes 29 ms with one thread and 84-112 ms with
-/// two (gemm's thread hand-off costs more than it saves at these shapes),
-/// and a trainer step is ~1.4x faster with one; a second core then serves
-/// the runtime, a second trainer or the simulator. Raise it for the `paper`
-/// preset's large matrices.
-pub const DEFAULT_MATMUL_THREADS: usize = 1;
-
-/// `RAYON_NUM_THREADS` if set to a positive number, else
-/// [`DEFAULT_MATMUL_THREADS`].
+/// `RAYON_NUM_THREADS` if set to a positive number, else 0 (all cores).
 pub fn matmul_threads_from_env() -> usize {
-    std::env::var("RAYON_NUM_THREADS").ok().and_then(|v| v.parse().ok()).filter(|&n| n > 0).unwrap_or(DEFAULT_MATMUL_THREADS)
+    std::env::var("RAYON_NUM_THREADS").ok().and_then(|v| v.parse().ok()).unwrap_or(0)
 }
 
-/// Give candle's CPU matmul (and rayon's global pool) `n` threads by setting
-/// `RAYON_NUM_THREADS`, which candle reads on every matmul (and, unset,
-/// re-derives from /proc/cpuinfo each time). Call it at the top of `main`,
-/// before any other thread exists, because it sets an environment variable.
+/// Give candle's CPU matmul (and rayon's global pool) `n` threads, 0 meaning
+/// one per available core, by setting `RAYON_NUM_THREADS`, which candle reads
+/// on every matmul (and, unset, re-derives from /proc/cpuinfo each time).
+/// Call it at the top of `main`, before any other thread exists, because it
+/// sets an environment variable.
+///
+/// Measured on the idle 2-core machine (15 Dec): serving is faster with both
+/// cores (`plan-bench small 10 6`: 1 client p50 476 ms with 2 threads vs
+/// 537 ms with 1; 8 clients 3.66 vs 2.82 plans/s), training with one (a
+/// small training step of 8: 1.2 s vs 1.5 s, and two trainers side by side
+/// each get a core), and on a loaded machine one thread avoids waiting on a
+/// descheduled gemm worker.
 pub fn pin_cpu_threads(n: usize) {
-    std::env::set_var("RAYON_NUM_THREADS", n.max(1).to_string());
+    let n = if n == 0 { std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1) } else { n };
+    std::env::set_var("RAYON_NUM_THREADS", n.to_string());
 }
 
 #[cfg(test)]

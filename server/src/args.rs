@@ -81,10 +81,10 @@ pub struct ServerArgs {
     /// Largest accepted instruction, UTF-8 bytes.
     #[arg(long, env = "WORLDFLY_MAX_INSTRUCTION_BYTES", default_value_t = 8192)]
     pub max_instruction_bytes: usize,
-    /// Threads per CPU matmul (sets RAYON_NUM_THREADS at start-up). One is
-    /// fastest for the tiny and small presets on CPU (see
-    /// `worldfly_model::preprocess::DEFAULT_MATMUL_THREADS`).
-    #[arg(long, env = "RAYON_NUM_THREADS", default_value_t = worldfly_model::preprocess::DEFAULT_MATMUL_THREADS)]
+    /// Threads per CPU matmul, 0 = one per core (sets RAYON_NUM_THREADS at
+    /// start-up). Both cores serve the small preset fastest on an idle
+    /// machine; see `worldfly_model::preprocess::pin_cpu_threads`.
+    #[arg(long, env = "RAYON_NUM_THREADS", default_value_t = 0)]
     pub matmul_threads: usize,
     /// Skip the warm-up Plan before reporting SERVING (tests only).
     #[arg(long, env = "WORLDFLY_NO_WARMUP", hide = true)]

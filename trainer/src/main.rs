@@ -103,10 +103,11 @@ struct Args {
     /// Hide the progress bars.
     #[arg(long)]
     no_progress: bool,
-    /// Threads per CPU matmul (sets RAYON_NUM_THREADS). One is ~1.4x faster
-    /// than two for the small preset on 2 cores, and leaves a core for a
-    /// second trainer (two in parallel nearly double the throughput).
-    #[arg(long, env = "RAYON_NUM_THREADS", default_value_t = worldfly_model::preprocess::DEFAULT_MATMUL_THREADS)]
+    /// Threads per CPU matmul, 0 = one per core (sets RAYON_NUM_THREADS).
+    /// One is faster for the small preset on 2 cores (a training step of 8:
+    /// 1.2 s vs 1.5 s idle; 4.9 vs 2.0 samples/s with a second trainer
+    /// beside it) and leaves a core for a second trainer.
+    #[arg(long, env = "RAYON_NUM_THREADS", default_value_t = 1)]
     matmul_threads: usize,
     /// Testing aid: stop abruptly after this many updates (no checkpoint, no
     /// model directory), as a kill -9 would.
