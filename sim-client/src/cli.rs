@@ -339,14 +339,24 @@ fn evaluate(args: EvalArgs) -> Result<()> {
         ProgressStyle::with_template("{bar:40} {pos}/{len} episodes  {msg}  [{elapsed_precise} < {eta}]")
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
+    // `done` counts the episodes in episodes.jsonl, resumed ones included;
+    // the running SR and the ETA are over the episodes run now (the resumed
+    // ones' records are not handed to the callback).
     let successes = std::sync::atomic::AtomicUsize::new(0);
+    let new_records = std::sync::atomic::AtomicUsize::new(0);
     let progress = |done: usize, _total: usize, r: &crate::metrics::EpisodeRecord| {
-        if r.success {
-            successes.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        use std::sync::atomic::Ordering::Relaxed;
+        let new = new_records.fetch_add(1, Relaxed) + 1;
+        let s = successes.fetch_add(usize::from(r.success), Relaxed) + usize::from(r.success);
+        let resumed = done.saturating_sub(new);
+        if new == 1 && resumed > 0 {
+            // Jump over the resumed episodes without counting them as speed.
+            bar.set_position(resumed as u64);
+            bar.reset_eta();
         }
-        let s = successes.load(std::sync::atomic::Ordering::Relaxed);
         bar.set_position(done as u64);
-        bar.set_message(format!("SR {:.1}%", 100.0 * s as f64 / done.max(1) as f64));
+        let sr = 100.0 * s as f64 / new as f64;
+        bar.set_message(if resumed > 0 { format!("SR {sr:.1}% of {new} new") } else { format!("SR {sr:.1}%") });
     };
     let summary = if args.policy == PolicyKind::Server {
         evaluate_remote(&args, &bench, split, &episodes, &bar, &progress)?
