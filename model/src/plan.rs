@@ -256,6 +256,17 @@ impl WorldFly {
     pub fn config(&self) -> &WorldFlyConfig {
         &self.cfg
     }
+
+    /// Overrides the config's `action_noise_scale` (the sampler's action
+    /// temperature; see [`WorldFlyConfig::action_noise_scale`]) for every
+    /// later plan. Refuses negative or non-finite values.
+    pub fn set_action_noise_scale(&mut self, scale: f64) -> Result<(), ModelError> {
+        if !scale.is_finite() || scale < 0.0 {
+            return Err(ModelError::config("action_noise_scale", format!("{scale} must be a finite number >= 0")));
+        }
+        self.cfg.action_noise_scale = scale;
+        Ok(())
+    }
     pub fn tokenizer(&self) -> &InstructionTokenizer {
         &self.tokenizer
     }

@@ -38,6 +38,12 @@ pub struct ServerArgs {
     /// Largest accepted per-request denoising step count.
     #[arg(long, env = "WORLDFLY_MAX_DENOISING_STEPS", default_value_t = 200)]
     pub max_denoising_steps: u32,
+    /// Action temperature of the sampler: the standard deviation of the action
+    /// noise it starts from (default: the model config's, 1 for trained
+    /// models = the paper's sampler). Below 1 pulls plans towards the model's
+    /// mode; Info reports the value in use, and sim-client records it.
+    #[arg(long, env = "WORLDFLY_ACTION_NOISE_SCALE")]
+    pub action_noise_scale: Option<f64>,
     /// Most Plans computed together in one model batch.
     #[arg(long, env = "WORLDFLY_MAX_BATCH_SIZE", default_value_t = 8)]
     pub max_batch_size: usize,

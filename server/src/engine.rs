@@ -53,6 +53,8 @@ pub struct ModelSummary {
     pub frame_codec: String,
     pub device: String,
     pub supports_future_frames: bool,
+    /// The sampler's action noise scale in use (after `--action-noise-scale`).
+    pub action_noise_scale: f64,
 }
 
 impl ModelSummary {
@@ -85,6 +87,7 @@ impl ModelSummary {
                 .collect(),
             max_queue: args.max_queue as u32,
             supports_future_frames: self.supports_future_frames,
+            action_noise_scale: Some(self.action_noise_scale),
         }
     }
 
@@ -148,7 +151,10 @@ pub fn load(args: &ServerArgs) -> anyhow::Result<Loaded> {
         );
     }
     let started = Instant::now();
-    let model = WorldFly::load(dir, &device).with_context(|| format!("--model {}", dir.display()))?;
+    let mut model = WorldFly::load(dir, &device).with_context(|| format!("--model {}", dir.display()))?;
+    if let Some(scale) = args.action_noise_scale {
+        model.set_action_noise_scale(scale).map_err(|e| anyhow::anyhow!("--action-noise-scale {scale}: {e}"))?;
+    }
     let sha = worldfly_model::plan::model_sha256(dir).with_context(|| format!("hashing {}", dir.display()))?;
     let cfg = model.config();
     let summary = ModelSummary {
@@ -165,9 +171,10 @@ pub fn load(args: &ServerArgs) -> anyhow::Result<Loaded> {
         frame_codec: model.codec().name().to_string(),
         device: args.device.clone(),
         supports_future_frames: cfg.variant.has_world_branch(),
+        action_noise_scale: cfg.action_noise_scale,
     };
     let mut backend = ModelBackend::new(model, args.text_cache_size, args.frame_cache_size);
-    tracing::info!(model = %summary.model_id, sha256 = %summary.model_sha256, load_ms = started.elapsed().as_millis() as u64, "model loaded");
+    tracing::info!(model = %summary.model_id, sha256 = %summary.model_sha256, action_noise_scale = summary.action_noise_scale, load_ms = started.elapsed().as_millis() as u64, "model loaded");
     if !args.no_warmup {
         let warm = Instant::now();
         backend.warm_up().context("warm-up plan")?;

@@ -475,7 +475,7 @@ fn evaluate_remote(
     let pool = ServerPool::new(&a.servers, a.api_key.as_deref(), retry, timeout)?;
     let (info, model) = rt.block_on(check_servers(&pool, &settings))?;
     eprintln!(
-        "server {}: model {} (sha256 {}..., preset {}, variant {}, device {}, server {}), {} denoising steps, {} episodes in flight{}{}",
+        "server {}: model {} (sha256 {}..., preset {}, variant {}, device {}, server {}), {} denoising steps{}, {} episodes in flight{}{}",
         pool.urls().join(","),
         model.model_id,
         model.model_sha256.get(..12).unwrap_or(&model.model_sha256),
@@ -484,6 +484,7 @@ fn evaluate_remote(
         model.device,
         info.server_version,
         model.denoising_steps,
+        crate::metrics::noise_scale_note(model.action_noise_scale),
         a.concurrency,
         if a.imagination_metrics { ", imagination metrics" } else { "" },
         voting.map(|(m, alpha)| format!(", action voting m={m} alpha={alpha}")).unwrap_or_default(),

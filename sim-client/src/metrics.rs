@@ -182,9 +182,27 @@ pub struct ModelInfo {
     pub server_version: String,
     /// Euler steps the run asked for (the server's default when not given).
     pub denoising_steps: u32,
+    /// The server's action noise scale (sampler temperature; 1 = the
+    /// paper's sampler). Runs recorded before it existed read as 1.
+    #[serde(default = "unit_noise_scale")]
+    pub action_noise_scale: f64,
     /// `[cache m, decay alpha]` when `--action-voting` executed the chunks.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub action_voting: Option<(usize, f64)>,
+}
+
+/// `", action noise scale 0.5"` when the sampler's temperature is not the
+/// paper's 1, else nothing.
+pub fn noise_scale_note(scale: f64) -> String {
+    if scale == 1.0 {
+        String::new()
+    } else {
+        format!(", action noise scale {scale}")
+    }
+}
+
+fn unit_noise_scale() -> f64 {
+    1.0
 }
 
 impl EpisodeRecord {
@@ -404,13 +422,14 @@ impl Summary {
         }
         if let Some(m) = &self.model {
             s.push_str(&format!(
-                "model {} ({} {}, {}, server {}, {} denoising steps{})\n",
+                "model {} ({} {}, {}, server {}, {} denoising steps{}{})\n",
                 m.model_id,
                 m.preset,
                 m.variant,
                 m.device,
                 m.server_version,
                 m.denoising_steps,
+                noise_scale_note(m.action_noise_scale),
                 m.action_voting.map(|(c, d)| format!(", action voting m={c} alpha={d}")).unwrap_or_default()
             ));
         }
@@ -427,6 +446,15 @@ mod tests {
     use super::*;
 
     const G: [f64; 3] = [10.0, 0.0, 10.0];
+
+    #[test]
+    fn model_info_from_before_the_noise_scale_field_reads_as_the_papers_sampler() {
+        let old = r#"{"model_id":"m","model_sha256":"ab","preset":"small","variant":"worldfly","device":"cpu","server_version":"0.1.0","denoising_steps":10}"#;
+        let m: ModelInfo = serde_json::from_str(old).unwrap();
+        assert_eq!(m.action_noise_scale, 1.0);
+        assert_eq!(noise_scale_note(m.action_noise_scale), "");
+        assert_eq!(noise_scale_note(0.5), ", action noise scale 0.5");
+    }
 
     #[test]
     fn navigation_error_is_3d() {

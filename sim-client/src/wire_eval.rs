@@ -116,6 +116,8 @@ pub async fn check_servers(pool: &ServerPool, settings: &WireSettings) -> Result
         device: info.device.clone(),
         server_version: info.server_version.clone(),
         denoising_steps: settings.denoising_steps.unwrap_or(info.default_denoising_steps),
+        // Servers older than the field do not send it: they sampled at 1.
+        action_noise_scale: info.action_noise_scale.unwrap_or(1.0),
         action_voting: settings.voting,
     };
     Ok((info, model))
@@ -152,16 +154,22 @@ fn check_resumable(dir: &Path, run: &WireRun<'_>, model: &ModelInfo) -> Result<(
         )));
     }
     if let Some(m) = &old.model {
-        if m.model_sha256 != model.model_sha256 || m.denoising_steps != model.denoising_steps || m.action_voting != model.action_voting {
+        if m.model_sha256 != model.model_sha256
+            || m.denoising_steps != model.denoising_steps
+            || m.action_voting != model.action_voting
+            || m.action_noise_scale != model.action_noise_scale
+        {
             return Err(WireError::Resume(format!(
-                "{} was recorded with model sha256 {}, {} denoising steps, voting {:?}; this run has sha256 {}, {} steps, voting {:?}; use another --out",
+                "{} was recorded with model sha256 {}, {} denoising steps, voting {:?}, action noise scale {}; this run has sha256 {}, {} steps, voting {:?}, action noise scale {}; use another --out",
                 dir.display(),
                 m.model_sha256,
                 m.denoising_steps,
                 m.action_voting,
+                m.action_noise_scale,
                 model.model_sha256,
                 model.denoising_steps,
-                model.action_voting
+                model.action_voting,
+                model.action_noise_scale
             )));
         }
     }

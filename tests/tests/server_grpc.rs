@@ -240,3 +240,42 @@ async fn metrics_endpoint_shows_the_latency_histograms() {
     server.shutdown();
     server.wait().await.unwrap();
 }
+
+/// `--action-noise-scale` overrides the model config, Info reports it, and
+/// at 0 an action-only model's plan no longer depends on the seed (its only
+/// noise is the action noise); a negative value is refused at load with the
+/// flag's name.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn action_noise_scale_flag_is_reported_and_applied() {
+    let model = worldfly_tests::tiny_model_dir_with(worldfly_model::Variant::ActionOnly);
+    let default = start_server(model.path(), |_| {}).await;
+    let mut c = client(default.grpc_addr).await;
+    assert_eq!(c.info(InfoRequest {}).await.unwrap().into_inner().action_noise_scale, Some(1.0));
+    let seeded = |seed| {
+        let mut r = request(rgb8_frames(40, 30, 3));
+        r.options.as_mut().unwrap().seed = Some(seed);
+        r
+    };
+    let a = c.plan(seeded(1)).await.unwrap().into_inner();
+    let b = c.plan(seeded(2)).await.unwrap().into_inner();
+    assert_ne!(a.actions, b.actions, "at scale 1 the seed must matter");
+    default.shutdown();
+    default.wait().await.unwrap();
+
+    let cold = start_server(model.path(), |a| a.action_noise_scale = Some(0.0)).await;
+    let mut c = client(cold.grpc_addr).await;
+    assert_eq!(c.info(InfoRequest {}).await.unwrap().into_inner().action_noise_scale, Some(0.0));
+    let a = c.plan(seeded(1)).await.unwrap().into_inner();
+    let b = c.plan(seeded(2)).await.unwrap().into_inner();
+    assert_eq!(a.actions, b.actions, "at scale 0 the plan is the deterministic flow from zero noise");
+    cold.shutdown();
+    cold.wait().await.unwrap();
+
+    let mut args = worldfly_server::ServerArgs::for_model(model.path());
+    args.addr = "127.0.0.1:0".parse().unwrap();
+    args.metrics_addr = "127.0.0.1:0".parse().unwrap();
+    args.action_noise_scale = Some(-1.0);
+    let server = worldfly_server::start(args).await.expect("binds");
+    let err = server.ready().await.unwrap_err().to_string();
+    assert!(err.contains("--action-noise-scale") && err.contains(">= 0"), "{err}");
+}
