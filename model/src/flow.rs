@@ -28,7 +28,7 @@ use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 use worldfly_proto::action::{decode_action, DecodedAction, Primitive, ACTION_DIM};
 
-use crate::transformer::{DualBranchTransformer, Exec, HistoryContext, TextContext};
+use crate::transformer::{DualBranchTransformer, HistoryContext, TextContext};
 
 /// Per-dimension map between centred action vectors (what floor decoding
 /// reads) and the normalised space the action branch works in (what the
@@ -277,7 +277,7 @@ pub fn flow_matching_loss(
         _ => None,
     };
     let noisy_actions = interpolate(&targets.actions, &noise.action, &noise.tau)?;
-    let v = model.forward(&history, text, noisy_future.as_ref(), &noisy_actions, &noise.tau, Exec::Train)?;
+    let v = model.forward(&history, text, noisy_future.as_ref(), &noisy_actions, &noise.tau)?;
     let action = (v.action - (&noise.action - &targets.actions)?)?.sqr()?.mean_all()?;
     let world = match (v.world, &targets.future, &noise.world) {
         (Some(vw), Some(x), Some(eps)) => Some((vw - (eps - x)?)?.sqr()?.mean_all()?),
@@ -308,7 +308,6 @@ pub fn euler_sample(
     world_noise: Option<Tensor>,
     action_noise: Tensor,
     steps: usize,
-    exec: Exec,
 ) -> Result<Sample> {
     if steps == 0 {
         return Err(candle_core::Error::Msg("denoising steps must be at least 1".into()));
@@ -321,7 +320,7 @@ pub fn euler_sample(
     for i in 0..steps {
         let tau_value = 1.0 - i as f64 * dt;
         let tau = Tensor::full(tau_value as f32, b, &device)?;
-        let v = model.forward(history, text, future.as_ref(), &actions, &tau, exec)?;
+        let v = model.forward(history, text, future.as_ref(), &actions, &tau)?;
         actions = (actions - (v.action * dt)?)?;
         future = match (future, v.world) {
             (Some(f), Some(vw)) => Some((f - (vw * dt)?)?),

@@ -30,7 +30,7 @@ use crate::config::{CodecConfig, WorldFlyConfig};
 use crate::error::ModelError;
 use crate::flow::{decode_actions, euler_sample, seeded_normal, PlannedAction};
 use crate::text::{InstructionTokenizer, T5TextEncoder, TokenizedInstruction};
-use crate::transformer::{DualBranchTransformer, Exec};
+use crate::transformer::{DualBranchTransformer};
 
 /// Sentences the tokenizer of an untrained model ([`WorldFly::write_untrained`])
 /// is fitted on.
@@ -483,7 +483,7 @@ impl WorldFly {
             an.push((seeded_normal(&mut rng, &[k, cfg.action_dim], dev)? * cfg.action_noise_scale)?);
         }
         let world_noise = if wn.is_empty() { None } else { Some(Tensor::stack(&wn, 0)?) };
-        let sample = euler_sample(&self.transformer, &history, &text, world_noise, Tensor::stack(&an, 0)?, steps, Exec::Infer)?;
+        let sample = euler_sample(&self.transformer, &history, &text, world_noise, Tensor::stack(&an, 0)?, steps)?;
         let plans = decode_actions(&sample.actions, &cfg.action_normalizer)?;
         let denoise_ms = ms(t0);
 

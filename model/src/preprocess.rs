@@ -14,9 +14,13 @@ pub fn resize_to_model(image: RgbImage, width: u32, height: u32) -> RgbImage {
     }
 }
 
-/// `RAYON_NUM_THREADS` if set to a positive number, else 0 (all cores).
-pub fn matmul_threads_from_env() -> usize {
-    std::env::var("RAYON_NUM_THREADS").ok().and_then(|v| v.parse().ok()).unwrap_or(0)
+/// Matmul threads the server (and `plan-bench`, which measures it) uses
+/// unless told otherwise; see [`pin_cpu_threads`] for the measurements.
+pub const SERVING_MATMUL_THREADS: usize = 1;
+
+/// `RAYON_NUM_THREADS` if set to a number (0 = all cores), else `default`.
+pub fn matmul_threads_from_env(default: usize) -> usize {
+    std::env::var("RAYON_NUM_THREADS").ok().and_then(|v| v.parse().ok()).unwrap_or(default)
 }
 
 /// Give candle's CPU matmul (and rayon's global pool) `n` threads, 0 meaning
@@ -25,12 +29,16 @@ pub fn matmul_threads_from_env() -> usize {
 /// Call it at the top of `main`, before any other thread exists, because it
 /// sets an environment variable.
 ///
-/// Measured on the idle 2-core machine (15 Dec): serving is faster with both
-/// cores (`plan-bench small 10 6`: 1 client p50 476 ms with 2 threads vs
-/// 537 ms with 1; 8 clients 3.66 vs 2.82 plans/s), training with one (a
-/// small training step of 8: 1.2 s vs 1.5 s, and two trainers side by side
-/// each get a core), and on a loaded machine one thread avoids waiting on a
-/// descheduled gemm worker.
+/// Measured on the idle 2-core machine (15 Dec), after the denoiser dropped
+/// candle's fused softmax / layer-norm kernels: one thread serves the small
+/// preset faster (`plan-bench small 10 6`: 1 client p50 310-325 ms with 1
+/// thread vs ~500 ms with 2; 8 clients 3.6-3.9 vs 3.5 plans/s) and leaves the
+/// other core to the runtime (frame decoding) and, in the main job, to
+/// sim-client's renderer; training is faster with one too (a small training
+/// step of 8: 1.2 s vs 1.5 s, and two trainers side by side each get a core).
+/// At this model's shapes (a few hundred rows of width 128-768) the gemm
+/// hand-off costs more than the second core gives; larger batches or models
+/// on bigger CPUs may differ: measure with `RAYON_NUM_THREADS=N plan-bench`.
 pub fn pin_cpu_threads(n: usize) {
     let n = if n == 0 { std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1) } else { n };
     std::env::set_var("RAYON_NUM_THREADS", n.to_string());

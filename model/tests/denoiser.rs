@@ -8,7 +8,7 @@ use worldfly_model::flow::{
     decode_actions, euler_sample, flow_matching_loss, seeded_normal, ActionNormalizer, FlowNoise, FlowTargets,
 };
 use worldfly_model::text::{T5TextEncoder, TokenizedInstruction};
-use worldfly_model::transformer::{DualBranchTransformer, Exec, Variant};
+use worldfly_model::transformer::{DualBranchTransformer, Variant};
 use worldfly_model::checkpoint::seeded_var_builder;
 use worldfly_model::WorldFlyConfig;
 use worldfly_proto::action::Primitive;
@@ -90,7 +90,7 @@ fn every_variable_of_every_variant_gets_a_finite_nonzero_gradient() {
 }
 
 #[test]
-fn output_shapes_and_fused_inference_path_match_training_path() {
+fn output_shapes_and_masked_text_padding() {
     for variant in VARIANTS {
         let cfg = WorldFlyConfig::tiny().with_variant(variant);
         let vm = VarMap::new();
@@ -104,25 +104,17 @@ fn output_shapes_and_fused_inference_path_match_training_path() {
         let t = targets(&cfg, b, 3);
         let hist = model.prepare_history(&t.history).unwrap();
         let tau = Tensor::new(&[0.3f32, 0.9], &Device::Cpu).unwrap();
-        let run = |exec| model.forward(&hist, &text, t.future.as_ref(), &t.actions, &tau, exec).unwrap();
-        let (train, infer) = (run(Exec::Train), run(Exec::Infer));
-        assert_eq!(train.action.dims(), &[b, cfg.chunk_length, 8]);
-        let diff = (train.action - &infer.action).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
-        assert!(diff < 1e-5, "{variant}: action diff {diff}");
-        match (train.world, infer.world) {
-            (Some(a), Some(bw)) => {
-                assert_eq!(a.dims(), &[b, cfg.chunk_length, cfg.latent_channels, cfg.latent_height, cfg.latent_width]);
-                let diff = (a - bw).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
-                assert!(diff < 1e-5, "{variant}: world diff {diff}");
-            }
-            (None, None) => assert_eq!(variant, Variant::ActionOnly),
-            _ => panic!("paths disagree on the world branch"),
+        let v = model.forward(&hist, &text, t.future.as_ref(), &t.actions, &tau).unwrap();
+        assert_eq!(v.action.dims(), &[b, cfg.chunk_length, 8]);
+        match v.world {
+            Some(w) => assert_eq!(w.dims(), &[b, cfg.chunk_length, cfg.latent_channels, cfg.latent_height, cfg.latent_width]),
+            None => assert_eq!(variant, Variant::ActionOnly),
         }
         // Padding is masked: changing a padded text position changes nothing.
         let e2 = e.slice_assign(&[1..2, 4..5, 0..cfg.text_dim], &Tensor::ones((1, 1, cfg.text_dim), DType::F32, &Device::Cpu).unwrap()).unwrap();
         let text2 = model.prepare_text(&e2, &mask).unwrap();
-        let a1 = model.forward(&hist, &text, t.future.as_ref(), &t.actions, &tau, Exec::Infer).unwrap().action;
-        let a2 = model.forward(&hist, &text2, t.future.as_ref(), &t.actions, &tau, Exec::Infer).unwrap().action;
+        let a1 = model.forward(&hist, &text, t.future.as_ref(), &t.actions, &tau).unwrap().action;
+        let a2 = model.forward(&hist, &text2, t.future.as_ref(), &t.actions, &tau).unwrap().action;
         let diff = (a1 - a2).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
         assert!(diff < 1e-6, "{variant}: padding leaked {diff}");
     }
@@ -143,8 +135,8 @@ fn coupling_carries_information_between_branches_only_in_worldfly() {
         let tau = Tensor::new(&[0.5f32], &Device::Cpu).unwrap();
         let f1 = t.future.clone().unwrap();
         let f2 = (&f1 + 1.0).unwrap();
-        let a1 = model.forward(&hist, &text, Some(&f1), &t.actions, &tau, Exec::Infer).unwrap().action;
-        let a2 = model.forward(&hist, &text, Some(&f2), &t.actions, &tau, Exec::Infer).unwrap().action;
+        let a1 = model.forward(&hist, &text, Some(&f1), &t.actions, &tau).unwrap().action;
+        let a2 = model.forward(&hist, &text, Some(&f2), &t.actions, &tau).unwrap().action;
         let diff = (a1 - a2).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
         assert_eq!(diff > 1e-6, coupled, "{variant}: {diff}");
     }
@@ -221,7 +213,7 @@ fn tiny_model_overfits_and_sampler_recovers_the_training_actions() {
     let mut r = ChaCha8Rng::seed_from_u64(77);
     let wn = seeded_normal(&mut r, &[n, cfg.chunk_length, c, h, w], &dev).unwrap();
     let an = seeded_normal(&mut r, &[n, cfg.chunk_length, 8], &dev).unwrap();
-    let s = euler_sample(&model, &hist, &text, Some(wn), an, 20, Exec::Infer).unwrap();
+    let s = euler_sample(&model, &hist, &text, Some(wn), an, 20).unwrap();
     let plans = decode_actions(&s.actions, &norm).unwrap();
     let mut correct = 0;
     for (plan, chunk) in plans.iter().zip(&chunks) {

@@ -88,9 +88,9 @@ pub struct ServerArgs {
     #[arg(long, env = "WORLDFLY_MAX_INSTRUCTION_BYTES", default_value_t = 8192)]
     pub max_instruction_bytes: usize,
     /// Threads per CPU matmul, 0 = one per core (sets RAYON_NUM_THREADS at
-    /// start-up). Both cores serve the small preset fastest on an idle
+    /// start-up). One thread serves the small preset fastest on the 2-core
     /// machine; see `worldfly_model::preprocess::pin_cpu_threads`.
-    #[arg(long, env = "RAYON_NUM_THREADS", default_value_t = 0)]
+    #[arg(long, env = "RAYON_NUM_THREADS", default_value_t = worldfly_model::preprocess::SERVING_MATMUL_THREADS)]
     pub matmul_threads: usize,
     /// Skip the warm-up Plan before reporting SERVING (tests only).
     #[arg(long, env = "WORLDFLY_NO_WARMUP", hide = true)]

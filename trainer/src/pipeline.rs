@@ -26,7 +26,7 @@ use worldfly_model::codec::{psnr, ssim, ConvVae, FrameCodec, CONV_VAE_PREFIX};
 use worldfly_model::config::{CodecConfig, WorldFlyConfig};
 use worldfly_model::flow::{decode_actions, euler_sample, flow_matching_loss, invalid_rate, FlowNoise, FlowTargets};
 use worldfly_model::text::{pad_batch, InstructionTokenizer, T5TextEncoder};
-use worldfly_model::transformer::{DualBranchTransformer, Exec, Variant};
+use worldfly_model::transformer::{DualBranchTransformer, Variant};
 use worldfly_proto::action::Primitive;
 
 use crate::atomic;
@@ -678,7 +678,7 @@ fn validate(
         let hist = policy.denoiser.prepare_history(&batch.targets.history)?;
         let world_noise = batch.targets.future.as_ref().map(|f| worldfly_model::flow::seeded_normal(&mut rng, f.dims(), device)).transpose()?;
         let action_noise = worldfly_model::flow::seeded_normal(&mut rng, batch.targets.actions.dims(), device)?;
-        let sample = euler_sample(&policy.denoiser, &hist, &text_ctx, world_noise, action_noise, rc.val_denoise_steps.max(1), Exec::Infer)?;
+        let sample = euler_sample(&policy.denoiser, &hist, &text_ctx, world_noise, action_noise, rc.val_denoise_steps.max(1))?;
         let plans = decode_actions(&sample.actions, &cfg.action_normalizer)?;
         invalid += invalid_rate(&plans) * plans.len() as f64;
         for (plan, truth) in plans.iter().zip(&batch.chunks) {

@@ -24,7 +24,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use worldfly_model::flow::{flow_matching_loss, seeded_normal, ActionNormalizer, FlowNoise, FlowTargets};
 use worldfly_model::text::T5TextEncoder;
-use worldfly_model::transformer::{DualBranchTransformer, Exec};
+use worldfly_model::transformer::{DualBranchTransformer};
 use worldfly_model::{FrameInput, Instruction, PlanInput, Rgb8Image, Variant, WorldFly, WorldFlyConfig};
 use worldfly_proto::action::Primitive;
 
@@ -244,22 +244,17 @@ fn bench(preset: &str, variant: &str, iters: usize, batch: usize) -> Result<()> 
         let act = seeded_normal(&mut rng, &[b, cfg.chunk_length, cfg.action_dim], &dev)?;
         let tau = Tensor::full(0.5f32, b, &dev)?;
         let fut_opt = cfg.variant.has_world_branch().then_some(&fut);
-        let t_infer = time_it(iters * 4, || {
-            tm.forward(&hctx, &tctx, fut_opt, &act, &tau, Exec::Infer)?;
-            Ok(())
-        })?;
-        let t_train = time_it(iters * 2, || {
-            tm.forward(&hctx, &tctx, fut_opt, &act, &tau, Exec::Train)?;
+        let t_step = time_it(iters * 4, || {
+            tm.forward(&hctx, &tctx, fut_opt, &act, &tau)?;
             Ok(())
         })?;
         let flops = db.matmul_flops_per_step(b, text.tokens);
         println!(
-            "denoising step, batch {b}: {:.2} ms fused / {:.2} ms differentiable path; {:.2} GFLOP -> {:.1} GFLOP/s ({:.0}% of matmul)",
-            t_infer * 1e3,
-            t_train * 1e3,
+            "denoising step, batch {b}: {:.2} ms; {:.2} GFLOP -> {:.1} GFLOP/s ({:.0}% of matmul)",
+            t_step * 1e3,
             flops / 1e9,
-            flops / t_infer / 1e9,
-            100.0 * flops / t_infer / 1e9 / mm
+            flops / t_step / 1e9,
+            100.0 * flops / t_step / 1e9 / mm
         );
     }
 
@@ -412,7 +407,7 @@ fn bench_codec(version: &str, size: usize, batch: usize, iters: usize) -> Result
 }
 
 fn main() -> Result<()> {
-    worldfly_model::preprocess::pin_cpu_threads(worldfly_model::preprocess::matmul_threads_from_env());
+    worldfly_model::preprocess::pin_cpu_threads(worldfly_model::preprocess::matmul_threads_from_env(0));
     let cli = Cli::parse();
     match cli.cmd {
         Cmd::Params { preset, variant } => params(&preset, &variant),

@@ -1,23 +1,17 @@
 //! Attention, norms and linear layers of the denoiser.
 //!
-//! Two execution paths share every weight:
-//! * [`Exec::Train`] uses only ops with a backward pass in candle 0.11
-//!   (`ops::softmax`, a composed layer norm): the fused kernels carry no
-//!   gradient (toolchain notes) and would silently freeze upstream weights.
-//! * [`Exec::Infer`] uses the fused `softmax_last_dim` and `layer_norm`
-//!   kernels. A test checks both paths agree within 1e-5.
+//! One execution path for training and inference: softmax and layer norm are
+//! composed from ops that have a backward pass in candle 0.11. The fused
+//! kernels (`softmax_last_dim`, `ops::layer_norm`) carry no gradient
+//! (toolchain notes), and at this model's shapes they were also *slower* on
+//! this machine: `worldfly-model bench --preset small`, one matmul thread,
+//! idle, 15 Dec: denoising step at batch 1 38.4 ms with both fused vs 27.4 ms
+//! composed, full 10-step plan 446 vs 339 ms; through the server
+//! (`plan-bench small 10 6`) p50 474 vs 325 ms. An earlier inference-only
+//! path used them; it is gone.
 
-use candle_core::{DType, Device, Module, Result, Tensor, D};
+use candle_core::{Module, Result, Tensor, D};
 use candle_nn::{Init, VarBuilder};
-
-/// Which implementation of the non-matmul ops to run.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Exec {
-    /// Differentiable composed ops (training, gradient tests).
-    Train,
-    /// Fused kernels without backward (inference; faster).
-    Infer,
-}
 
 /// Standard deviation of the normal init of every weight matrix (the GPT-2 /
 /// DiT value). Not zero anywhere: DiT's zero-initialised adaLN gates and output
@@ -83,41 +77,30 @@ pub fn table(rows: usize, width: usize, name: &str, vb: &VarBuilder) -> Result<T
 
 /// Layer norm without learned affine (adaLN supplies scale and shift; where
 /// there is no modulation the following projection absorbs them).
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, Copy)]
 pub struct PlainNorm {
-    ones: Tensor,
-    zeros: Tensor,
     eps: f64,
 }
 
-impl PlainNorm {
-    pub fn new(width: usize, device: &Device) -> Result<Self> {
-        Ok(Self {
-            ones: Tensor::ones(width, DType::F32, device)?,
-            zeros: Tensor::zeros(width, DType::F32, device)?,
-            eps: 1e-6,
-        })
+impl Default for PlainNorm {
+    fn default() -> Self {
+        Self { eps: 1e-6 }
     }
+}
 
-    pub fn forward(&self, x: &Tensor, exec: Exec) -> Result<Tensor> {
-        match exec {
-            Exec::Infer if x.is_contiguous() => candle_nn::ops::layer_norm(x, &self.ones, &self.zeros, self.eps as f32),
-            _ => {
-                let mean = x.mean_keepdim(D::Minus1)?;
-                let centred = x.broadcast_sub(&mean)?;
-                let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
-                centred.broadcast_div(&(var + self.eps)?.sqrt()?)
-            }
-        }
+impl PlainNorm {
+
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let mean = x.mean_keepdim(D::Minus1)?;
+        let centred = x.broadcast_sub(&mean)?;
+        let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
+        centred.broadcast_div(&(var + self.eps)?.sqrt()?)
     }
 }
 
 /// Softmax over the last dim on the chosen path.
-pub fn softmax(x: &Tensor, exec: Exec) -> Result<Tensor> {
-    match exec {
-        Exec::Train => candle_nn::ops::softmax(x, D::Minus1),
-        Exec::Infer => candle_nn::ops::softmax_last_dim(x),
-    }
+pub fn softmax(x: &Tensor) -> Result<Tensor> {
+    candle_nn::ops::softmax(x, D::Minus1)
 }
 
 /// `[B, N, H*hd]` -> contiguous `[B, H, N, hd]`.
@@ -129,14 +112,14 @@ fn split_heads(x: &Tensor, heads: usize) -> Result<Tensor> {
 /// Scaled dot-product attention on `[B, H, N, hd]` tensors, queries already
 /// scaled by 1/sqrt(hd). `bias` (`[B, 1, 1, Nk]`, 0 or -1e9) masks padded keys.
 /// Returns `[B, Nq, H*hd]`.
-pub fn attend(q: &Tensor, k: &Tensor, v: &Tensor, bias: Option<&Tensor>, exec: Exec) -> Result<Tensor> {
+pub fn attend(q: &Tensor, k: &Tensor, v: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
     let (b, h, nq, hd) = q.dims4()?;
     let scores = q.matmul(&k.t()?)?;
     let scores = match bias {
         Some(bias) => scores.broadcast_add(bias)?,
         None => scores,
     };
-    let probs = softmax(&scores, exec)?;
+    let probs = softmax(&scores)?;
     probs.matmul(v)?.transpose(1, 2)?.reshape((b, nq, h * hd))
 }
 
@@ -160,7 +143,7 @@ impl SelfAttention {
     }
 
     /// `x`: `[B, N, D]` (already normalised and modulated).
-    pub fn forward(&self, x: &Tensor, exec: Exec) -> Result<Tensor> {
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let (b, n, d) = x.dims3()?;
         let h = self.heads;
         // One matmul for Q, K and V, then one copy into head-major layout.
@@ -168,7 +151,7 @@ impl SelfAttention {
         let q = (qkv.get(0)? * self.scale)?;
         let k = qkv.get(1)?;
         let v = qkv.get(2)?;
-        self.out.forward(&attend(&q, &k, &v, None, exec)?)
+        self.out.forward(&attend(&q, &k, &v, None)?)
     }
 }
 
@@ -216,7 +199,7 @@ impl CrossAttention {
     }
 
     /// `x`: `[B, Nq, D]` (normalised); returns `[B, Nq, D]`.
-    pub fn forward(&self, x: &Tensor, kv: &KeyValues, bias: Option<&Tensor>, exec: Exec) -> Result<Tensor> {
+    pub fn forward(&self, x: &Tensor, kv: &KeyValues, bias: Option<&Tensor>) -> Result<Tensor> {
         let q = (split_heads(&self.q.forward(x)?, self.heads)? * self.scale)?;
         // Batch rows of `kv` may be shared (1) or per sample (B).
         let (k, v) = if kv.k.dim(0)? == q.dim(0)? {
@@ -225,7 +208,7 @@ impl CrossAttention {
             let shape = (q.dim(0)?, kv.k.dim(1)?, kv.k.dim(2)?, kv.k.dim(3)?);
             (kv.k.broadcast_as(shape)?.contiguous()?, kv.v.broadcast_as(shape)?.contiguous()?)
         };
-        self.out.forward(&attend(&q, &k, &v, bias, exec)?)
+        self.out.forward(&attend(&q, &k, &v, bias)?)
     }
 }
 
@@ -260,11 +243,25 @@ impl Mlp {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use candle_core::{DType, Device};
 
     #[test]
     fn gelu_tanh_equals_candles_gelu() {
         let x = Tensor::arange(-600i64, 600, &Device::Cpu).unwrap().to_dtype(DType::F32).unwrap().affine(0.01, 0.0).unwrap();
         let d = (gelu_tanh(&x).unwrap() - x.gelu().unwrap()).unwrap().abs().unwrap().max_all().unwrap();
         assert!(d.to_scalar::<f32>().unwrap() < 1e-5);
+    }
+
+    /// The composed norm and softmax compute what candle's fused kernels do.
+    #[test]
+    fn composed_norm_and_softmax_equal_candles_fused_kernels() {
+        let x = Tensor::randn(0f32, 3.0, (2, 5, 48), &Device::Cpu).unwrap();
+        let norm = PlainNorm::default();
+        let (ones, zeros) = (Tensor::ones(48, DType::F32, &Device::Cpu).unwrap(), Tensor::zeros(48, DType::F32, &Device::Cpu).unwrap());
+        let fused = candle_nn::ops::layer_norm(&x, &ones, &zeros, norm.eps as f32).unwrap();
+        let d = (norm.forward(&x).unwrap() - fused).unwrap().abs().unwrap().max_all().unwrap();
+        assert!(d.to_scalar::<f32>().unwrap() < 1e-5);
+        let d = (softmax(&x).unwrap() - candle_nn::ops::softmax_last_dim(&x).unwrap()).unwrap().abs().unwrap().max_all().unwrap();
+        assert!(d.to_scalar::<f32>().unwrap() < 1e-6);
     }
 }

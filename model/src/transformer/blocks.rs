@@ -26,7 +26,7 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use super::attention::{linear, CrossAttention, Linear, Exec, KeyValues, Mlp, PlainNorm, SelfAttention};
+use super::attention::{linear, CrossAttention, Linear, KeyValues, Mlp, PlainNorm, SelfAttention};
 
 /// The six adaLN vectors of one block, each `[B, 1, D]`.
 #[derive(Debug, Clone)]
@@ -77,7 +77,7 @@ impl BranchBlock {
             branch_attn,
             text_attn: CrossAttention::new(width, text_dim, heads, vb.pp("text_attn"))?,
             mlp: Mlp::new(width, mlp_ratio * width, vb.pp("mlp"))?,
-            norm: PlainNorm::new(width, vb.device())?,
+            norm: PlainNorm::default(),
             width,
         })
     }
@@ -108,35 +108,35 @@ impl BranchBlock {
     }
 
     /// Layer-normalised block input, the source the other branch's coupling attends to.
-    pub fn normed(&self, x: &Tensor, exec: Exec) -> Result<Tensor> {
-        self.norm.forward(x, exec)
+    pub fn normed(&self, x: &Tensor) -> Result<Tensor> {
+        self.norm.forward(x)
     }
 
     /// Self-attention sublayer.
-    pub fn self_attention(&self, x: &Tensor, m: &Modulation, exec: Exec) -> Result<Tensor> {
-        let h = modulate(&self.norm.forward(x, exec)?, &m.shift_sa, &m.scale_sa)?;
-        x + self.self_attn.forward(&h, exec)?.broadcast_mul(&m.gate_sa)?
+    pub fn self_attention(&self, x: &Tensor, m: &Modulation) -> Result<Tensor> {
+        let h = modulate(&self.norm.forward(x)?, &m.shift_sa, &m.scale_sa)?;
+        x + self.self_attn.forward(&h)?.broadcast_mul(&m.gate_sa)?
     }
 
     /// Cross-branch sublayer: keys/values from the other branch's (normed) block input.
-    pub fn branch_attention(&self, x: &Tensor, other_normed: &Tensor, exec: Exec) -> Result<Tensor> {
+    pub fn branch_attention(&self, x: &Tensor, other_normed: &Tensor) -> Result<Tensor> {
         match &self.branch_attn {
             Some(attn) => {
                 let kv = attn.key_values(other_normed)?;
-                x + attn.forward(&self.norm.forward(x, exec)?, &kv, None, exec)?
+                x + attn.forward(&self.norm.forward(x)?, &kv, None)?
             }
             None => Ok(x.clone()),
         }
     }
 
     /// Instruction cross-attention sublayer with precomputed keys/values.
-    pub fn text_attention(&self, x: &Tensor, kv: &KeyValues, bias: &Tensor, exec: Exec) -> Result<Tensor> {
-        x + self.text_attn.forward(&self.norm.forward(x, exec)?, kv, Some(bias), exec)?
+    pub fn text_attention(&self, x: &Tensor, kv: &KeyValues, bias: &Tensor) -> Result<Tensor> {
+        x + self.text_attn.forward(&self.norm.forward(x)?, kv, Some(bias))?
     }
 
     /// MLP sublayer.
-    pub fn feed_forward(&self, x: &Tensor, m: &Modulation, exec: Exec) -> Result<Tensor> {
-        let h = modulate(&self.norm.forward(x, exec)?, &m.shift_mlp, &m.scale_mlp)?;
+    pub fn feed_forward(&self, x: &Tensor, m: &Modulation) -> Result<Tensor> {
+        let h = modulate(&self.norm.forward(x)?, &m.shift_mlp, &m.scale_mlp)?;
         x + self.mlp.forward(&h)?.broadcast_mul(&m.gate_mlp)?
     }
 }

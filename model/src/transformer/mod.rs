@@ -33,7 +33,6 @@ pub mod config;
 use candle_core::{DType, Device, Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
 
-pub use attention::Exec;
 use attention::{linear, table, KeyValues, Linear, PlainNorm};
 use blocks::{modulate, BranchBlock};
 pub use config::{DualBranchConfig, Variant};
@@ -130,16 +129,16 @@ impl OutputHead {
         Ok(Self {
             ada: linear(width, 2 * width, true, vb.pp("final_ada"))?,
             out: linear(width, out_dim, true, vb.pp("out"))?,
-            norm: PlainNorm::new(width, vb.device())?,
+            norm: PlainNorm::default(),
             width,
         })
     }
 
-    fn forward(&self, x: &Tensor, time_silu: &Tensor, exec: Exec) -> Result<Tensor> {
+    fn forward(&self, x: &Tensor, time_silu: &Tensor) -> Result<Tensor> {
         let m = self.ada.forward(time_silu)?.unsqueeze(1)?;
         let shift = m.narrow(2, 0, self.width)?;
         let scale = m.narrow(2, self.width, self.width)?;
-        self.out.forward(&modulate(&self.norm.forward(x, exec)?, &shift, &scale)?)
+        self.out.forward(&modulate(&self.norm.forward(x)?, &shift, &scale)?)
     }
 }
 
@@ -319,7 +318,6 @@ impl DualBranchTransformer {
         noisy_future: Option<&Tensor>,
         noisy_actions: &Tensor,
         tau: &Tensor,
-        exec: Exec,
     ) -> Result<Velocity> {
         let cfg = &self.cfg;
         let history_tokens = cfg.history_length * cfg.tokens_per_frame();
@@ -350,25 +348,25 @@ impl DualBranchTransformer {
                     let coupled = wb.is_coupled() && layer.action.is_coupled();
                     // Coupling reads the other branch's block input, taken before self-attention.
                     let (src_w, src_a) = if coupled {
-                        (Some(wb.normed(xw, exec)?), Some(layer.action.normed(&x_a, exec)?))
+                        (Some(wb.normed(xw)?), Some(layer.action.normed(&x_a)?))
                     } else {
                         (None, None)
                     };
-                    let mut hw = wb.self_attention(xw, &m_w, exec)?;
-                    let mut ha = layer.action.self_attention(&x_a, &m_a, exec)?;
+                    let mut hw = wb.self_attention(xw, &m_w)?;
+                    let mut ha = layer.action.self_attention(&x_a, &m_a)?;
                     if let (Some(src_w), Some(src_a)) = (&src_w, &src_a) {
-                        hw = wb.branch_attention(&hw, src_a, exec)?;
-                        ha = layer.action.branch_attention(&ha, src_w, exec)?;
+                        hw = wb.branch_attention(&hw, src_a)?;
+                        ha = layer.action.branch_attention(&ha, src_w)?;
                     }
-                    hw = wb.text_attention(&hw, text_w, &text.bias, exec)?;
-                    ha = layer.action.text_attention(&ha, text_a, &text.bias, exec)?;
-                    x_w = Some(wb.feed_forward(&hw, &m_w, exec)?);
-                    x_a = layer.action.feed_forward(&ha, &m_a, exec)?;
+                    hw = wb.text_attention(&hw, text_w, &text.bias)?;
+                    ha = layer.action.text_attention(&ha, text_a, &text.bias)?;
+                    x_w = Some(wb.feed_forward(&hw, &m_w)?);
+                    x_a = layer.action.feed_forward(&ha, &m_a)?;
                 }
                 _ => {
-                    let ha = layer.action.self_attention(&x_a, &m_a, exec)?;
-                    let ha = layer.action.text_attention(&ha, text_a, &text.bias, exec)?;
-                    x_a = layer.action.feed_forward(&ha, &m_a, exec)?;
+                    let ha = layer.action.self_attention(&x_a, &m_a)?;
+                    let ha = layer.action.text_attention(&ha, text_a, &text.bias)?;
+                    x_a = layer.action.feed_forward(&ha, &m_a)?;
                 }
             }
         }
@@ -376,7 +374,7 @@ impl DualBranchTransformer {
         let world = match (&self.world, &x_w, &t_w) {
             (Some(stem), Some(xw), Some(tw)) => {
                 let future = xw.narrow(1, history_tokens, cfg.chunk_length * cfg.tokens_per_frame())?;
-                let patches = stem.head.forward(&future, tw, exec)?;
+                let patches = stem.head.forward(&future, tw)?;
                 Some(unpatchify(
                     &patches,
                     cfg.chunk_length,
@@ -389,7 +387,7 @@ impl DualBranchTransformer {
             _ => None,
         };
         let action_tokens = x_a.narrow(1, history_tokens, cfg.chunk_length)?;
-        let action = self.action.head.forward(&action_tokens, &t_a, exec)?;
+        let action = self.action.head.forward(&action_tokens, &t_a)?;
         Ok(Velocity { world, action })
     }
 }

@@ -20,7 +20,7 @@ fn percentile(sorted: &[f64], q: f64) -> f64 {
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     // As worldfly-server's main does, before any thread exists.
-    worldfly_model::preprocess::pin_cpu_threads(worldfly_model::preprocess::matmul_threads_from_env());
+    worldfly_model::preprocess::pin_cpu_threads(worldfly_model::preprocess::matmul_threads_from_env(worldfly_model::preprocess::SERVING_MATMUL_THREADS));
     tokio::runtime::Builder::new_multi_thread().enable_all().build()?.block_on(bench())
 }
 
