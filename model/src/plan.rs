@@ -338,10 +338,7 @@ impl WorldFly {
                         format!("RGB8 data has {} bytes, expected {}", img.data.len(), 3 * w * h),
                     ));
                 }
-                let t = Tensor::from_slice(&img.data, (h, w, 3), &Device::Cpu)?
-                    .to_dtype(DType::F32)?
-                    .permute((2, 0, 1))?;
-                Ok((t / 255.0)?.to_device(&self.device)?)
+                Ok(crate::preprocess::rgb8_to_tensor(&img.data, 1, h, w, &self.device)?.squeeze(0)?)
             }
             FrameInput::Tensor(t) => {
                 if t.dims() != [3, h, w] {

@@ -14,6 +14,17 @@ pub fn resize_to_model(image: RgbImage, width: u32, height: u32) -> RgbImage {
     }
 }
 
+/// `n` RGB8 frames (`n * height * width * 3` bytes, row-major, interleaved)
+/// as a `[n, 3, height, width]` f32 tensor in [0, 1] on `device`: the
+/// layout and scaling every frame codec takes, for served and training frames.
+pub fn rgb8_to_tensor(bytes: &[u8], n: usize, height: usize, width: usize, device: &candle_core::Device) -> candle_core::Result<candle_core::Tensor> {
+    let data: Vec<f32> = bytes.iter().map(|&b| f32::from(b) / 255.0).collect();
+    candle_core::Tensor::from_vec(data, (n, height, width, 3), &candle_core::Device::Cpu)?
+        .permute((0, 3, 1, 2))?
+        .contiguous()?
+        .to_device(device)
+}
+
 /// Matmul threads the server (and `plan-bench`, which measures it) uses
 /// unless told otherwise; see [`pin_cpu_threads`] for the measurements.
 pub const SERVING_MATMUL_THREADS: usize = 1;

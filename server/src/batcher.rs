@@ -20,7 +20,7 @@ use std::{
 use image::RgbImage;
 use tokio::sync::oneshot;
 
-use crate::{error::PlanError, validate::PlanJob};
+use crate::{error::PlanError, metrics::ms, validate::PlanJob};
 
 /// The model, as the batcher sees it.
 pub trait Backend: Send + 'static {
@@ -226,9 +226,6 @@ fn run_worker<B: Backend>(shared: Arc<Shared>, mut backend: B) {
     tracing::info!("model thread: queue closed and drained, exiting");
 }
 
-fn ms(d: Duration) -> f64 {
-    d.as_secs_f64() * 1e3
-}
 
 #[cfg(test)]
 mod tests {

@@ -22,7 +22,7 @@ use worldfly_proto::{
 use crate::{
     batcher::{Batcher, PlanResult},
     error::PlanError,
-    metrics as m,
+    metrics::{self as m, ms},
     validate::{validate, Limits},
 };
 
@@ -207,9 +207,6 @@ fn parse_grpc_timeout(value: &str) -> Option<Duration> {
     })
 }
 
-fn ms(d: Duration) -> f64 {
-    d.as_secs_f64() * 1e3
-}
 
 #[cfg(test)]
 mod tests {

@@ -445,20 +445,14 @@ mod tests {
         assert_eq!((r.ended_by, r.steps), (EndedBy::MaxSteps, 7));
     }
 
-    /// A camera whose frame's first pixel encodes the x position.
-    struct XCamera;
-    impl Camera for XCamera {
-        fn render(&self, pose: &Pose) -> RgbImage {
-            RgbImage::from_pixel(2, 2, image::Rgb([pose.position[0] as u8, 0, 0]))
-        }
-    }
+    const XCAMERA: crate::uav::testworld::XCamera = crate::uav::testworld::XCamera { width: 2, height: 2 };
 
     #[test]
     fn the_history_repeats_the_first_frame_then_slides() {
         let world = Boxes(vec![]);
         let kin = Kinematics::new(&world, 1.0);
         let ep = episode(vec![Primitive::Stop], [300.0, 0.0, 10.0]);
-        let mut r = EpisodeRunner::new(&ep, kin, Some(&XCamera), EvalConfig::default());
+        let mut r = EpisodeRunner::new(&ep, kin, Some(&XCAMERA), EvalConfig::default());
         let xs = |r: &EpisodeRunner<'_>| r.frames().iter().map(|f| f.get_pixel(0, 0)[0]).collect::<Vec<u8>>();
         assert_eq!(xs(&r), vec![0, 0, 0]);
         r.apply(&ActionChunk::Primitives(vec![Primitive::Forward3m]));

@@ -345,13 +345,7 @@ mod tests {
         assert!(written.iter().all(|p| p.parent() == Some(dir.path())), "{written:?}");
     }
 
-    /// A camera whose frame's grey level is the x position.
-    struct XCamera;
-    impl crate::eval::Camera for XCamera {
-        fn render(&self, pose: &crate::pose::Pose) -> RgbImage {
-            flat(3, 2, pose.position[0] as u8)
-        }
-    }
+    const XCAMERA: crate::uav::testworld::XCamera = crate::uav::testworld::XCamera { width: 3, height: 2 };
 
     #[test]
     fn the_recorder_saves_every_episode_of_a_run() {
@@ -378,7 +372,7 @@ mod tests {
             .collect();
         let out = tempfile::tempdir().unwrap();
         let frames_dir = out.path().join(FRAMES_DIR);
-        let lookup = |_: &Episode| Some((kin, Some(&XCamera as &dyn crate::eval::Camera)));
+        let lookup = |_: &Episode| Some((kin, Some(&XCAMERA as &dyn crate::eval::Camera)));
         let mut recorder = FrameRecorder::new(Box::new(ExpertPolicy::default()), &frames_dir);
         let run = EvalRun { split: "easy", config: EvalConfig::default(), out_dir: None, resume: false, progress: None };
         let summary = run_split(&run, &mut recorder, &eps, &lookup).unwrap();

@@ -117,6 +117,19 @@ impl<'w> Kinematics<'w> {
 pub(crate) mod testworld {
     use super::CollisionWorld;
 
+    /// A camera rendering a `width x height` frame whose red channel is the
+    /// x position (so a test can read back where each frame was taken).
+    pub struct XCamera {
+        pub width: u32,
+        pub height: u32,
+    }
+
+    impl crate::eval::Camera for XCamera {
+        fn render(&self, pose: &crate::pose::Pose) -> image::RgbImage {
+            image::RgbImage::from_pixel(self.width, self.height, image::Rgb([pose.position[0] as u8, 0, 0]))
+        }
+    }
+
     /// Axis-aligned boxes `[min_x, min_y, max_x, max_y, height]`, checked by
     /// dense sampling along the segment (slow but obviously right).
     pub struct Boxes(pub Vec<[f64; 5]>);

@@ -439,13 +439,7 @@ mod tests {
         assert!(e.contains("actions[2].vector has 7"), "{e}");
     }
 
-    /// A camera whose frame is a flat colour given by the x position.
-    struct XCamera;
-    impl Camera for XCamera {
-        fn render(&self, pose: &Pose) -> RgbImage {
-            RgbImage::from_pixel(16, 16, image::Rgb([pose.position[0] as u8, 0, 0]))
-        }
-    }
+    const XCAMERA: crate::uav::testworld::XCamera = crate::uav::testworld::XCamera { width: 16, height: 16 };
 
     #[test]
     fn imagination_compares_along_the_predicted_rollout_and_stops_at_stop() {
@@ -461,13 +455,13 @@ mod tests {
         let vectors = vec![fwd, fwd, stop, fwd];
         let resp = PlanResponse { future_frames: frames, ..response(&vectors.iter().map(|v| v.to_vec()).collect::<Vec<_>>()) };
         let mut scores = Vec::new();
-        let (imagined, real) = imagination_step(&resp, &vectors, start, kin, &XCamera, &mut scores).unwrap();
+        let (imagined, real) = imagination_step(&resp, &vectors, start, kin, &XCAMERA, &mut scores).unwrap();
         assert_eq!(scores.len(), 2, "the rollout stops at the predicted Stop");
         assert_eq!((imagined.len(), real.len()), (4, 2));
         assert_eq!(real[1].get_pixel(0, 0)[0], 6);
         assert_eq!(scores[0].0, crate::imagination::PSNR_CAP_DB);
         assert!(scores[1].0 < 20.0, "{:?}", scores[1]);
         let short = PlanResponse { future_frames: vec![], ..resp };
-        assert!(imagination_step(&short, &vectors, start, kin, &XCamera, &mut scores).unwrap_err().contains("future_frames has 0"));
+        assert!(imagination_step(&short, &vectors, start, kin, &XCAMERA, &mut scores).unwrap_err().contains("future_frames has 0"));
     }
 }

@@ -13,7 +13,8 @@ use serde::{Deserialize, Serialize};
 use worldfly_model::codec::FrameCodec;
 
 use crate::atomic;
-use crate::data::{frames_to_tensor, load_frame, Dataset};
+use worldfly_model::preprocess::rgb8_to_tensor;
+use crate::data::{load_frame, Dataset};
 use crate::error::{Result, TrainerError};
 
 /// Frames per shard file.
@@ -114,7 +115,7 @@ pub fn load_or_build(
         for p in chunk {
             bytes.extend(load_frame(p, h, w)?);
         }
-        let frames = frames_to_tensor(&bytes, chunk.len(), h, w, device)?;
+        let frames = rgb8_to_tensor(&bytes, chunk.len(), h, w, device)?;
         let z = codec.encode(&frames)?.to_device(&Device::Cpu)?.flatten_all()?.to_vec1::<f32>()?;
         data.extend(z);
         progress((b * batch_size + chunk.len()).min(all.len()), all.len());

@@ -326,15 +326,6 @@ pub fn load_frame(path: &Path, height: usize, width: usize) -> Result<Vec<u8>> {
     Ok(resize_to_model(img.to_rgb8(), width as u32, height as u32).into_raw())
 }
 
-/// HWC RGB bytes of `n` frames -> `[n, 3, H, W]` f32 in [0, 1].
-pub fn frames_to_tensor(bytes: &[u8], n: usize, height: usize, width: usize, device: &candle_core::Device) -> Result<candle_core::Tensor> {
-    let data: Vec<f32> = bytes.iter().map(|&b| f32::from(b) / 255.0).collect();
-    Ok(candle_core::Tensor::from_vec(data, (n, height, width, 3), &candle_core::Device::Cpu)?
-        .permute((0, 3, 1, 2))?
-        .contiguous()?
-        .to_device(device)?)
-}
-
 /// Purposes of the derived random streams (so shuffling, noise and
 /// validation draws never share a stream).
 #[derive(Debug, Clone, Copy)]

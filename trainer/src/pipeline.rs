@@ -32,7 +32,8 @@ use worldfly_proto::action::Primitive;
 use crate::atomic;
 use crate::cache::{self, LatentStore};
 use crate::checkpoint;
-use crate::data::{frames_to_tensor, load_frame, rng_for, BatchSampler, DataCursor, Dataset, SampleRef, Stream};
+use worldfly_model::preprocess::rgb8_to_tensor;
+use crate::data::{load_frame, rng_for, BatchSampler, DataCursor, Dataset, SampleRef, Stream};
 use crate::error::{Result, TrainerError};
 use crate::init::seeded_var_builder;
 use crate::optim::{clip_grad_norm, AdamW, AdamWConfig, LrSchedule};
@@ -459,7 +460,7 @@ fn fit_vae(rc: &RunConfig, vae_cfg: &worldfly_model::codec::ConvVaeConfig, ds: &
         for &i in &picks {
             bytes.extend_from_slice(&train_bytes[i * frame_bytes..(i + 1) * frame_bytes]);
         }
-        let frames = frames_to_tensor(&bytes, picks.len(), h, w, device)?;
+        let frames = rgb8_to_tensor(&bytes, picks.len(), h, w, device)?;
         let noise = vae.sample_posterior_noise(picks.len(), &mut rng)?;
         let loss = vae.training_loss(&frames, &noise)?;
         let mut grads = loss.total.backward()?;
@@ -478,15 +479,15 @@ fn fit_vae(rc: &RunConfig, vae_cfg: &worldfly_model::codec::ConvVaeConfig, ds: &
     let stats_bytes = &train_bytes[..train_bytes.len().min(2048 * frame_bytes)];
     let batches: Vec<Tensor> = stats_bytes
         .chunks(16 * frame_bytes)
-        .map(|c| frames_to_tensor(c, c.len() / frame_bytes, h, w, device))
-        .collect::<Result<_>>()?;
+        .map(|c| rgb8_to_tensor(c, c.len() / frame_bytes, h, w, device))
+        .collect::<candle_core::Result<_>>()?;
     let stats = vae.fit_latent_stats(batches.iter())?;
     drop(batches);
     vae.set_latent_stats(&stats, &varmap)?;
     let (mut psnr_sum, mut ssim_sum) = (0f64, 0f64);
     for c in eval_bytes.chunks(16 * frame_bytes) {
         let k = c.len() / frame_bytes;
-        let eval = frames_to_tensor(c, k, h, w, device)?;
+        let eval = rgb8_to_tensor(c, k, h, w, device)?;
         let recon = vae.decode(&vae.encode(&eval)?)?;
         psnr_sum += f64::from(psnr(&recon, &eval)?) * k as f64;
         ssim_sum += f64::from(ssim(&recon, &eval)?) * k as f64;
@@ -703,7 +704,7 @@ fn validate(
                     bytes.extend(load_frame(path, h, w)?);
                 }
             }
-            let truth = frames_to_tensor(&bytes, b * k, h, w, device)?;
+            let truth = rgb8_to_tensor(&bytes, b * k, h, w, device)?;
             psnr_sum += f64::from(psnr(&decoded, &truth)?) * (b * k) as f64;
             ssim_sum += f64::from(ssim(&decoded, &truth)?) * (b * k) as f64;
             frames_n += b * k;
