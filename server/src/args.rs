@@ -92,6 +92,12 @@ pub struct ServerArgs {
     /// machine; see `worldfly_model::preprocess::pin_cpu_threads`.
     #[arg(long, env = "RAYON_NUM_THREADS", default_value_t = worldfly_model::preprocess::SERVING_MATMUL_THREADS)]
     pub matmul_threads: usize,
+    /// Model worker threads draining the one queue, each computing its own
+    /// batch (Triton's instance groups). 0 = auto: on a CPU, cores divided by
+    /// --matmul-threads (2 workers of one thread each on the 2-core machine),
+    /// on a GPU 1. Workers share the weights and the caches.
+    #[arg(long, env = "WORLDFLY_MODEL_WORKERS", default_value_t = 0)]
+    pub model_workers: usize,
     /// Skip the warm-up Plan before reporting SERVING (tests only).
     #[arg(long, env = "WORLDFLY_NO_WARMUP", hide = true)]
     pub no_warmup: bool,

@@ -3,11 +3,14 @@
 //!
 //! Handlers `submit` validated jobs; the queue is bounded, and a full queue is
 //! answered at once with RESOURCE_EXHAUSTED rather than letting latency grow
-//! without limit. One OS thread (never a runtime worker) owns the [`Backend`]
-//! and loops: take the oldest job, wait at most `batch_wait` (counted from that
-//! job's arrival) for company with the same denoising step count, up to
-//! `max_batch_size`, drop jobs whose client went away or whose deadline passed,
-//! run the batch, reply through each job's oneshot channel.
+//! without limit. Each model worker is an OS thread (never a runtime worker)
+//! owning one [`Backend`]; it loops: take the oldest job, wait at most
+//! `batch_wait` (counted from that job's arrival) for company with the same
+//! denoising step count, up to `max_batch_size`, drop jobs whose client went
+//! away or whose deadline passed, run the batch, reply through each job's
+//! oneshot channel. Several workers (`--model-workers`, Triton's "instance
+//! group") drain the same queue, so on a CPU whose matmuls use one core each,
+//! two batches compute at once.
 
 use std::{
     collections::VecDeque,
@@ -94,18 +97,28 @@ pub struct Batcher {
 }
 
 impl Batcher {
-    /// Start the model thread.
-    pub fn start<B: Backend>(backend: B, config: BatchConfig) -> std::io::Result<(Batcher, JoinHandle<()>)> {
+    /// Start one model thread per backend (at least one), all draining the
+    /// same queue.
+    pub fn start<B: Backend>(backends: Vec<B>, config: BatchConfig) -> std::io::Result<(Batcher, Vec<JoinHandle<()>>)> {
+        if backends.is_empty() {
+            return Err(std::io::Error::new(std::io::ErrorKind::InvalidInput, "the batcher needs at least one model worker"));
+        }
         let config = BatchConfig { max_batch_size: config.max_batch_size.max(1), ..config };
         let shared = Arc::new(Shared {
             state: Mutex::new(State { queue: VecDeque::new(), closed: false }),
             wake: Condvar::new(),
             config,
         });
-        let worker_shared = shared.clone();
-        let handle =
-            std::thread::Builder::new().name("worldfly-model".into()).spawn(move || run_worker(worker_shared, backend))?;
-        Ok((Batcher { shared }, handle))
+        let mut handles = Vec::with_capacity(backends.len());
+        for (i, backend) in backends.into_iter().enumerate() {
+            let worker_shared = shared.clone();
+            handles.push(
+                std::thread::Builder::new()
+                    .name(format!("worldfly-model-{i}"))
+                    .spawn(move || run_worker(worker_shared, backend))?,
+            );
+        }
+        Ok((Batcher { shared }, handles))
     }
 
     /// Queue a job. Fails at once with `QueueFull` when `max_queue` jobs are
@@ -168,6 +181,10 @@ fn next_batch(shared: &Shared) -> Option<Vec<Pending>> {
             }
             state.queue = rest;
             metrics::gauge!("worldfly_queue_depth").set(state.queue.len() as f64);
+            if batch.is_empty() {
+                // Another worker took these jobs while this one waited.
+                continue;
+            }
             return Some(batch);
         }
         if state.closed {
@@ -223,7 +240,7 @@ fn run_worker<B: Backend>(shared: Arc<Shared>, mut backend: B) {
             let _ = p.reply.send(Reply { result, queue_ms, batch_size });
         }
     }
-    tracing::info!("model thread: queue closed and drained, exiting");
+    tracing::info!(thread = std::thread::current().name().unwrap_or("?"), "model thread: queue closed and drained, exiting");
 }
 
 
@@ -264,11 +281,49 @@ mod tests {
     fn start(max_batch: usize, max_queue: usize, wait_ms: u64, delay_ms: u64) -> (Batcher, mpsc::Receiver<Vec<u32>>) {
         let (tx, rx) = mpsc::channel();
         let (b, _h) = Batcher::start(
-            Recording { batches: tx, delay: Duration::from_millis(delay_ms) },
+            vec![Recording { batches: tx, delay: Duration::from_millis(delay_ms) }],
             BatchConfig { max_batch_size: max_batch, max_queue, batch_wait: Duration::from_millis(wait_ms) },
         )
         .unwrap();
         (b, rx)
+    }
+
+    /// Blocks in every batch until the test lets it go, after telling the test
+    /// it started: two batches in flight at once prove two workers compute
+    /// concurrently, with no timing assumption.
+    struct Gate {
+        started: mpsc::Sender<u32>,
+        go: Arc<Mutex<mpsc::Receiver<()>>>,
+    }
+
+    impl Backend for Gate {
+        fn run_batch(&mut self, jobs: &[PlanJob]) -> Vec<Result<PlanResult, PlanError>> {
+            let _ = self.started.send(jobs[0].step);
+            let _ = self.go.lock().unwrap().recv_timeout(Duration::from_secs(10));
+            jobs.iter().map(|_| Ok(PlanResult::default())).collect()
+        }
+    }
+
+    #[tokio::test]
+    async fn two_workers_compute_two_batches_at_once() {
+        let (started_tx, started) = mpsc::channel();
+        let (go_tx, go_rx) = mpsc::channel();
+        let go = Arc::new(Mutex::new(go_rx));
+        let gates = (0..2).map(|_| Gate { started: started_tx.clone(), go: go.clone() }).collect();
+        let config = BatchConfig { max_batch_size: 1, max_queue: 8, batch_wait: Duration::ZERO };
+        let (b, handles) = Batcher::start(gates, config).unwrap();
+        assert_eq!(handles.len(), 2);
+        let r1 = b.submit(job(1, 1), None).unwrap();
+        let r2 = b.submit(job(2, 1), None).unwrap();
+        // Both batches start before either is let go.
+        let mut seen = vec![started.recv_timeout(Duration::from_secs(10)).unwrap(), started.recv_timeout(Duration::from_secs(10)).unwrap()];
+        seen.sort();
+        assert_eq!(seen, vec![1, 2]);
+        go_tx.send(()).unwrap();
+        go_tx.send(()).unwrap();
+        r1.await.unwrap().result.unwrap();
+        r2.await.unwrap().result.unwrap();
+        assert!(Batcher::start(Vec::<Gate>::new(), b.config().clone()).is_err());
     }
 
     #[tokio::test]

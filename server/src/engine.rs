@@ -7,11 +7,15 @@
 //! - frame cache: SHA-256 of the resized RGB frame -> normalised latent (LRU).
 //!
 //! Hits and misses are counted in `worldfly_cache_hits_total{cache}` /
-//! `worldfly_cache_misses_total{cache}`.
+//! `worldfly_cache_misses_total{cache}`. With several model workers
+//! (`--model-workers`), every worker shares the same weights and the same two
+//! caches (each behind a mutex held only for lookups and inserts), so an
+//! episode whose steps land on different workers still hits.
 
 use std::{
     num::NonZeroUsize,
     path::Path,
+    sync::{Arc, Mutex, MutexGuard},
     time::Instant,
 };
 
@@ -108,10 +112,26 @@ impl ModelSummary {
     }
 }
 
-/// A loaded, warmed-up model ready for the batcher.
+/// A loaded, warmed-up model ready for the batcher: one backend per model
+/// worker, all sharing the weights and caches.
 pub struct Loaded {
-    pub backend: ModelBackend,
+    pub backends: Vec<ModelBackend>,
     pub summary: ModelSummary,
+}
+
+/// `--model-workers`, with 0 resolved: on a CPU, one worker per group of
+/// `--matmul-threads` cores (so the cores are all busy when several batches
+/// are ready), on a GPU one (batches already fill it).
+pub fn model_workers(args: &ServerArgs) -> usize {
+    if args.model_workers > 0 {
+        return args.model_workers;
+    }
+    if args.device != "cpu" {
+        return 1;
+    }
+    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let per_worker = if args.matmul_threads == 0 { cores } else { args.matmul_threads };
+    (cores / per_worker.max(1)).max(1)
 }
 
 /// Parse `--device`.
@@ -180,7 +200,10 @@ pub fn load(args: &ServerArgs) -> anyhow::Result<Loaded> {
         backend.warm_up().context("warm-up plan")?;
         tracing::info!(warmup_ms = warm.elapsed().as_millis() as u64, "warm-up plan done");
     }
-    Ok(Loaded { backend, summary })
+    let workers = model_workers(args);
+    let backends: Vec<ModelBackend> = (0..workers).map(|_| backend.another_worker()).collect();
+    tracing::info!(workers, matmul_threads = args.matmul_threads, "model workers");
+    Ok(Loaded { backends, summary })
 }
 
 fn model_id(dir: &Path) -> String {
@@ -190,16 +213,32 @@ fn model_id(dir: &Path) -> String {
         .unwrap_or_else(|| dir.display().to_string())
 }
 
+/// One model worker: shared weights, shared caches.
 pub struct ModelBackend {
-    model: WorldFly,
-    text_cache: LruCache<String, TextEmbedding>,
-    frame_cache: LruCache<[u8; 32], FrameLatent>,
+    model: Arc<WorldFly>,
+    text_cache: Arc<Mutex<LruCache<String, TextEmbedding>>>,
+    frame_cache: Arc<Mutex<LruCache<[u8; 32], FrameLatent>>>,
+}
+
+/// A poisoned cache lock only means a worker panicked mid-lookup; an LRU map
+/// is still consistent after any single get/put.
+fn locked<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|p| p.into_inner())
 }
 
 impl ModelBackend {
     pub fn new(model: WorldFly, text_cache: usize, frame_cache: usize) -> Self {
         let size = |n: usize| NonZeroUsize::new(n.max(1)).unwrap_or(NonZeroUsize::MIN);
-        ModelBackend { model, text_cache: LruCache::new(size(text_cache)), frame_cache: LruCache::new(size(frame_cache)) }
+        ModelBackend {
+            model: Arc::new(model),
+            text_cache: Arc::new(Mutex::new(LruCache::new(size(text_cache)))),
+            frame_cache: Arc::new(Mutex::new(LruCache::new(size(frame_cache)))),
+        }
+    }
+
+    /// Another worker over the same weights and caches.
+    pub fn another_worker(&self) -> Self {
+        ModelBackend { model: self.model.clone(), text_cache: self.text_cache.clone(), frame_cache: self.frame_cache.clone() }
     }
 
     /// One full plan on grey frames, bypassing (and not filling) the caches.
@@ -224,14 +263,14 @@ impl ModelBackend {
     }
 
     fn embed_instruction(&mut self, instruction: &str) -> Result<(TextEmbedding, f64), PlanError> {
-        if let Some(hit) = self.text_cache.get(instruction) {
+        if let Some(hit) = locked(&self.text_cache).get(instruction).cloned() {
             metrics::counter!(m::CACHE_HITS_TOTAL, "cache" => "instruction").increment(1);
-            return Ok((hit.clone(), 0.0));
+            return Ok((hit, 0.0));
         }
         metrics::counter!(m::CACHE_MISSES_TOTAL, "cache" => "instruction").increment(1);
         let t = Instant::now();
         let embedding = self.model.encode_instruction(instruction).map_err(model_error)?;
-        self.text_cache.put(instruction.to_string(), embedding.clone());
+        locked(&self.text_cache).put(instruction.to_string(), embedding.clone());
         Ok((embedding, t.elapsed().as_secs_f64() * 1e3))
     }
 
@@ -242,9 +281,16 @@ impl ModelBackend {
         let keys: Vec<Vec<[u8; 32]>> = jobs.iter().map(|j| j.frames.iter().map(frame_key).collect()).collect();
         let mut missing: Vec<[u8; 32]> = Vec::new();
         let mut missing_frames: Vec<FrameInput> = Vec::new();
+        // Latents found now are kept, so another worker evicting them while
+        // this batch encodes its misses cannot make them vanish.
+        let mut found: Vec<([u8; 32], FrameLatent)> = Vec::new();
+        let mut cache = locked(&self.frame_cache);
         for (job, job_keys) in jobs.iter().zip(&keys) {
             for (frame, key) in job.frames.iter().zip(job_keys) {
-                if self.frame_cache.get(key).is_some() {
+                if found.iter().any(|(k, _)| k == key) {
+                    metrics::counter!(m::CACHE_HITS_TOTAL, "cache" => "frame").increment(1);
+                } else if let Some(latent) = cache.get(key) {
+                    found.push((*key, latent.clone()));
                     metrics::counter!(m::CACHE_HITS_TOTAL, "cache" => "frame").increment(1);
                 } else if !missing.contains(key) {
                     metrics::counter!(m::CACHE_MISSES_TOTAL, "cache" => "frame").increment(1);
@@ -257,6 +303,7 @@ impl ModelBackend {
                 }
             }
         }
+        drop(cache);
         let mut encode_ms = 0.0;
         let mut fresh: Vec<([u8; 32], FrameLatent)> = Vec::new();
         if !missing_frames.is_empty() {
@@ -264,8 +311,9 @@ impl ModelBackend {
             let latents = self.model.encode_frames(&missing_frames).map_err(model_error)?;
             encode_ms = t.elapsed().as_secs_f64() * 1e3;
             fresh = missing.iter().copied().zip(latents).collect();
+            let mut cache = locked(&self.frame_cache);
             for (key, latent) in &fresh {
-                self.frame_cache.put(*key, latent.clone());
+                cache.put(*key, latent.clone());
             }
         }
         let mut per_job = Vec::with_capacity(jobs.len());
@@ -274,18 +322,18 @@ impl ModelBackend {
             let mut latents = Vec::with_capacity(job_keys.len());
             let mut waited = false;
             for key in job_keys {
-                // Look in this batch's fresh latents too, in case the cache is
-                // smaller than one batch's frames.
+                // From this batch's own lookups and encodes, never from the
+                // cache again (it may be smaller than one batch's frames).
                 let latent = match fresh.iter().find(|(k, _)| k == key) {
                     Some((_, l)) => {
                         waited = true;
                         l.clone()
                     }
-                    None => self
-                        .frame_cache
-                        .get(key)
-                        .cloned()
-                        .ok_or_else(|| PlanError::Internal("frame latent vanished from the cache".into()))?,
+                    None => found
+                        .iter()
+                        .find(|(k, _)| k == key)
+                        .map(|(_, l)| l.clone())
+                        .ok_or_else(|| PlanError::Internal("frame latent missing from its batch".into()))?,
                 };
                 latents.push(latent);
             }
@@ -368,5 +416,28 @@ fn model_error(e: ModelError) -> PlanError {
     match e {
         ModelError::Input { field, reason } => PlanError::invalid(field, reason),
         other => PlanError::Internal(other.to_string()),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn model_workers_auto_fills_the_cores_on_cpu_and_is_one_on_gpu() {
+        let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+        let mut args = ServerArgs::for_model("m");
+        args.model_workers = 0;
+        args.matmul_threads = 1;
+        assert_eq!(model_workers(&args), cores);
+        args.matmul_threads = 0; // every core per matmul: one worker
+        assert_eq!(model_workers(&args), 1);
+        args.matmul_threads = cores + 5; // more threads than cores: still one
+        assert_eq!(model_workers(&args), 1);
+        args.device = "cuda:0".into();
+        args.matmul_threads = 1;
+        assert_eq!(model_workers(&args), 1);
+        args.model_workers = 3; // explicit wins
+        assert_eq!(model_workers(&args), 3);
     }
 }

@@ -203,7 +203,7 @@ pub async fn start(args: ServerArgs) -> anyhow::Result<RunningServer> {
 
 /// Start the model thread for a loaded model and publish it to the service.
 fn install_model(loaded: engine::Loaded, args: &ServerArgs, state: &ReadyState) -> Result<(), String> {
-    let engine::Loaded { backend, summary } = loaded;
+    let engine::Loaded { backends, summary } = loaded;
     let info = summary.info(args);
     let limits = summary.limits(args);
     ::metrics::gauge!(
@@ -221,7 +221,7 @@ fn install_model(loaded: engine::Loaded, args: &ServerArgs, state: &ReadyState) 
         max_queue: args.max_queue,
         batch_wait: Duration::from_millis(args.batch_wait_ms),
     };
-    let (batcher, _thread) = Batcher::start(backend, config).map_err(|e| format!("starting model thread: {e}"))?;
+    let (batcher, _threads) = Batcher::start(backends, config).map_err(|e| format!("starting the model threads: {e}"))?;
     state.set(batcher, limits, info);
     Ok(())
 }

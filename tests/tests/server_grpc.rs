@@ -130,11 +130,14 @@ async fn every_bad_input_is_invalid_argument_naming_the_field_and_the_server_kee
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_full_queue_is_resource_exhausted_at_once_and_deadlines_are_honoured() {
     let model = tiny_model_dir();
+    // One model worker: a second one would serve the short-deadline request
+    // while the first is busy.
     let server = start_server(model.path(), |a| {
         a.max_queue = 1;
         a.max_batch_size = 1;
         a.batch_wait_ms = 0;
         a.max_denoising_steps = 1000;
+        a.model_workers = 1;
     })
     .await;
     let c = client(server.grpc_addr).await;
