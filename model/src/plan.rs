@@ -30,7 +30,7 @@ use crate::config::{CodecConfig, WorldFlyConfig};
 use crate::error::ModelError;
 use crate::flow::{decode_actions, euler_sample, seeded_normal, PlannedAction};
 use crate::text::{InstructionTokenizer, T5TextEncoder, TokenizedInstruction};
-use crate::transformer::{DualBranchTransformer};
+use crate::transformer::DualBranchTransformer;
 
 /// Sentences the tokenizer of an untrained model ([`WorldFly::write_untrained`])
 /// is fitted on.
@@ -259,12 +259,12 @@ impl WorldFly {
 
     /// Overrides the config's `action_noise_scale` (the sampler's action
     /// temperature; see [`WorldFlyConfig::action_noise_scale`]) for every
-    /// later plan. Refuses negative or non-finite values.
+    /// later plan. Refuses what [`WorldFlyConfig::validate`] refuses
+    /// (negative or non-finite values).
     pub fn set_action_noise_scale(&mut self, scale: f64) -> Result<(), ModelError> {
-        if !scale.is_finite() || scale < 0.0 {
-            return Err(ModelError::config("action_noise_scale", format!("{scale} must be a finite number >= 0")));
-        }
-        self.cfg.action_noise_scale = scale;
+        let cfg = WorldFlyConfig { action_noise_scale: scale, ..self.cfg.clone() };
+        cfg.validate()?;
+        self.cfg = cfg;
         Ok(())
     }
     pub fn tokenizer(&self) -> &InstructionTokenizer {

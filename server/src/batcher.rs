@@ -243,7 +243,6 @@ fn run_worker<B: Backend>(shared: Arc<Shared>, mut backend: B) {
     tracing::info!(thread = std::thread::current().name().unwrap_or("?"), "model thread: queue closed and drained, exiting");
 }
 
-
 #[cfg(test)]
 mod tests {
     //! The batcher's own logic, with a trivial backend that records the batches

@@ -24,7 +24,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use worldfly_model::flow::{flow_matching_loss, seeded_normal, ActionNormalizer, FlowNoise, FlowTargets};
 use worldfly_model::text::T5TextEncoder;
-use worldfly_model::transformer::{DualBranchTransformer};
+use worldfly_model::transformer::DualBranchTransformer;
 use worldfly_model::{FrameInput, Instruction, PlanInput, Rgb8Image, Variant, WorldFly, WorldFlyConfig};
 use worldfly_proto::action::Primitive;
 
