@@ -16,6 +16,7 @@ pub mod checkpoint;
 pub mod config;
 pub mod error;
 pub mod flow;
+pub mod kernels;
 pub mod plan;
 pub mod preprocess;
 pub mod transformer;

@@ -460,7 +460,7 @@ impl T5Attention {
             .matmul(&k.t()?)?
             .to_dtype(DType::F32)?
             .broadcast_add(bias)?;
-        let weights = candle_nn::ops::softmax(&scores, D::Minus1)?.to_dtype(v.dtype())?;
+        let weights = crate::kernels::softmax_last_dim(&scores)?.to_dtype(v.dtype())?;
         let weights = apply_dropout(&weights, dropout)?;
         let out =
             weights

@@ -1,16 +1,14 @@
 //! Attention, norms and linear layers of the denoiser.
 //!
-//! One execution path for training and inference: softmax and layer norm are
-//! composed from ops that have a backward pass in candle 0.11. The fused
-//! kernels (`softmax_last_dim`, `ops::layer_norm`) carry no gradient
-//! (toolchain notes), and at this model's shapes they were also *slower* on
-//! this machine: `worldfly-model bench --preset small`, one matmul thread,
-//! idle, 15 Dec: denoising step at batch 1 38.4 ms with both fused vs 27.4 ms
-//! composed, full 10-step plan 446 vs 339 ms; through the server
-//! (`plan-bench small 10 6`) p50 474 vs 325 ms. An earlier inference-only
-//! path used them; it is gone.
+//! One execution path for training and inference. Softmax, layer norm and
+//! GELU are the fused kernels of [`crate::kernels`] (with backward passes;
+//! candle's own fused softmax / layer norm have none and measured slower at
+//! these shapes: `worldfly-model bench --preset small`, one matmul thread,
+//! 15 Dec: denoising step at batch 1 38.4 ms with candle's fused kernels vs
+//! 27.4 ms composed).
 
-use candle_core::{Module, Result, Tensor, D};
+use crate::kernels;
+use candle_core::{Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
 /// Standard deviation of the normal init of every weight matrix (the GPT-2 /
@@ -89,18 +87,14 @@ impl Default for PlainNorm {
 }
 
 impl PlainNorm {
-
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let mean = x.mean_keepdim(D::Minus1)?;
-        let centred = x.broadcast_sub(&mean)?;
-        let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
-        centred.broadcast_div(&(var + self.eps)?.sqrt()?)
+        kernels::layer_norm_last_dim(x, self.eps)
     }
 }
 
-/// Softmax over the last dim on the chosen path.
+/// Softmax over the last dim.
 pub fn softmax(x: &Tensor) -> Result<Tensor> {
-    candle_nn::ops::softmax(x, D::Minus1)
+    kernels::softmax_last_dim(x)
 }
 
 /// `[B, N, H*hd]` -> contiguous `[B, H, N, hd]`.
@@ -212,16 +206,7 @@ impl CrossAttention {
     }
 }
 
-/// GELU, tanh approximation (DiT's and PyTorch's `GELU(approximate="tanh")`),
-/// computed as `x * sigmoid(2 sqrt(2/pi) (x + 0.044715 x^3))`, the same
-/// function since `(1 + tanh(z)) / 2 = sigmoid(2z)`. candle's `gelu` calls
-/// libm `tanhf` per element, which took ~12% of a `small` denoising step in
-/// perf; `sigmoid` uses `expf` and has a backward pass.
-pub fn gelu_tanh(x: &Tensor) -> Result<Tensor> {
-    let x3 = (x.sqr()? * x)?;
-    let z = (x + x3.affine(0.044715, 0.0)?)?.affine(2.0 * (2.0 / std::f64::consts::PI).sqrt(), 0.0)?;
-    x * candle_nn::ops::sigmoid(&z)?
-}
+pub use crate::kernels::gelu_tanh;
 
 /// Two-layer GELU MLP (tanh approximation, as DiT).
 #[derive(Debug, Clone)]
@@ -252,9 +237,9 @@ mod tests {
         assert!(d.to_scalar::<f32>().unwrap() < 1e-5);
     }
 
-    /// The composed norm and softmax compute what candle's fused kernels do.
+    /// Our norm and softmax compute what candle's (backward-less) kernels do.
     #[test]
-    fn composed_norm_and_softmax_equal_candles_fused_kernels() {
+    fn norm_and_softmax_equal_candles_kernels() {
         let x = Tensor::randn(0f32, 3.0, (2, 5, 48), &Device::Cpu).unwrap();
         let norm = PlainNorm::default();
         let (ones, zeros) = (Tensor::ones(48, DType::F32, &Device::Cpu).unwrap(), Tensor::zeros(48, DType::F32, &Device::Cpu).unwrap());
