@@ -61,3 +61,28 @@ fn broadcasts_and_reductions_accumulate_into_their_source() {
         assert!((gi - (wv[i] - mean)).abs() < 1e-5, "element {i}: {gi} vs {}", wv[i] - mean);
     }
 }
+
+/// Sums over leading and middle dims (the patched contiguous-run path of
+/// `third_party/candle-core`'s reduce) equal a plain loop that adds the terms
+/// in source order, bit for bit; the all-strided path (`[0, 2]`) too.
+#[test]
+fn sums_over_non_trailing_dims_match_a_plain_loop() {
+    let (a, b, c) = (3usize, 4usize, 5usize);
+    let v: Vec<f32> = (0..a * b * c).map(|i| ((i * 37 % 23) as f32 - 11.0) * 0.173).collect();
+    let x = Tensor::from_vec(v.clone(), (a, b, c), &Device::Cpu).unwrap();
+    for dims in [vec![0usize], vec![1], vec![0, 1], vec![0, 2]] {
+        let got: Vec<f32> = x.sum_keepdim(dims.clone()).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        let keep = |d: usize, i: usize| if dims.contains(&d) { 0 } else { i };
+        let out_dims = [a, b, c].iter().enumerate().map(|(d, &n)| if dims.contains(&d) { 1 } else { n }).collect::<Vec<_>>();
+        let mut want = vec![0f32; out_dims.iter().product()];
+        for i in 0..a {
+            for j in 0..b {
+                for k in 0..c {
+                    let o = (keep(0, i) * out_dims[1] + keep(1, j)) * out_dims[2] + keep(2, k);
+                    want[o] += v[(i * b + j) * c + k];
+                }
+            }
+        }
+        assert_eq!(got, want, "sum over {dims:?}");
+    }
+}
