@@ -83,6 +83,31 @@ fn max8(xs: &[f32]) -> f32 {
     rest.iter().fold(acc.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v)), |m, &v| m.max(v))
 }
 
+/// `exp` of every element, in place: Cephes' `expf` (range reduction by
+/// `ln 2` in two parts, degree-6 polynomial, exponent built from bits) written
+/// without branches so that the loop vectorises; libm's `expf` is a scalar call
+/// per element and was 7 % of a denoising step. Inputs are clamped to
+/// [-87.3, 88] (results 1.2e-38 ..= 1.7e38: softmax and sigmoid only need the
+/// limits to be tiny and huge). Relative error below 2.5e-7 (test).
+fn exp_in_place(xs: &mut [f32]) {
+    const ROUND: f32 = 12_582_912.0; // 1.5 * 2^23: x + ROUND - ROUND rounds to an integer
+    for v in xs.iter_mut() {
+        let x = v.clamp(-87.336_55, 88.0);
+        let t = x * std::f32::consts::LOG2_E + ROUND;
+        // t's low mantissa bits hold the rounded integer: a bit cast, where
+        // `n as i32` (saturating, NaN-checked) would stop the loop vectorising.
+        let n_bits = (t.to_bits() as i32).wrapping_sub(ROUND.to_bits() as i32);
+        let n = t - ROUND;
+        let r = x - n * 0.693_359_4 - n * -2.121_944_4e-4;
+        let p = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r
+            + 1.666_666_5e-1)
+            * r
+            + 5.000_000_1e-1;
+        let y = p * r * r + r + 1.0;
+        *v = y * f32::from_bits(((n_bits + 127) as u32) << 23);
+    }
+}
+
 // ---------------------------------------------------------------- softmax
 
 struct Softmax;
@@ -99,8 +124,9 @@ impl CustomOp1 for Softmax {
         for (xr, yr) in x.chunks_exact(d).zip(y.chunks_exact_mut(d)) {
             let m = max8(xr);
             for (o, &v) in yr.iter_mut().zip(xr) {
-                *o = (v - m).exp();
+                *o = v - m;
             }
+            exp_in_place(yr);
             let inv = 1.0 / sum8(yr);
             yr.iter_mut().for_each(|o| *o *= inv);
         }
@@ -265,9 +291,13 @@ pub fn layer_norm_composed(x: &Tensor, eps: f64) -> Result<Tensor> {
 
 // ---------------------------------------------------------------- GELU
 
-#[inline]
-fn sigmoid(z: f32) -> f32 {
-    1.0 / (1.0 + (-z).exp())
+/// `sigmoid(K (x + C x^3))` of every element of `x` into `out`.
+fn gelu_gate(x: &[f32], out: &mut [f32]) {
+    for (o, &v) in out.iter_mut().zip(x) {
+        *o = -GELU_K * (v + GELU_C * v * v * v);
+    }
+    exp_in_place(out);
+    out.iter_mut().for_each(|o| *o = 1.0 / (1.0 + *o));
 }
 
 struct GeluTanh;
@@ -279,7 +309,9 @@ impl CustomOp1 for GeluTanh {
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
         let x = f32_data(storage, layout, self.name())?;
-        let y = x.iter().map(|&v| v * sigmoid(GELU_K * (v + GELU_C * v * v * v))).collect();
+        let mut y = vec![0f32; x.len()];
+        gelu_gate(x, &mut y);
+        y.iter_mut().zip(x).for_each(|(o, &v)| *o *= v);
         Ok((CpuStorage::F32(y), layout.shape().clone()))
     }
 
@@ -307,14 +339,12 @@ impl CustomOp2 for GeluTanhBackward {
     ) -> Result<(CpuStorage, Shape)> {
         let x = f32_data(s1, l1, self.name())?;
         let g = f32_data(s2, l2, self.name())?;
-        let dx = x
-            .iter()
-            .zip(g)
-            .map(|(&v, &gv)| {
-                let s = sigmoid(GELU_K * (v + GELU_C * v * v * v));
-                gv * (s + v * s * (1.0 - s) * GELU_K * (1.0 + 3.0 * GELU_C * v * v))
-            })
-            .collect();
+        let mut dx = vec![0f32; x.len()];
+        gelu_gate(x, &mut dx);
+        for ((o, &v), &gv) in dx.iter_mut().zip(x).zip(g) {
+            let s = *o;
+            *o = gv * (s + v * s * (1.0 - s) * GELU_K * (1.0 + 3.0 * GELU_C * v * v));
+        }
         Ok((CpuStorage::F32(dx), l1.shape().clone()))
     }
 }
@@ -437,6 +467,21 @@ mod tests {
                 assert!((fd - g[idx] as f64).abs() < 2e-3 * fd.abs().max(1.0), "{name}[{idx}]: autograd {} vs finite difference {fd}", g[idx]);
             }
         }
+    }
+
+    #[test]
+    fn vectorised_exp_is_within_a_few_ulp_of_exp() {
+        let xs: Vec<f32> = (0..200_001).map(|i| -87.0 + 175.0 * i as f32 / 200_000.0).collect();
+        let mut ys = xs.clone();
+        exp_in_place(&mut ys);
+        for (&x, &y) in xs.iter().zip(&ys) {
+            let want = (x as f64).exp();
+            let rel = ((y as f64 - want) / want).abs();
+            assert!(rel < 2.5e-7, "exp({x}) = {y}, want {want} (relative error {rel:e})");
+        }
+        let mut limits = vec![-1e4f32, 1e4, f32::NEG_INFINITY];
+        exp_in_place(&mut limits);
+        assert!(limits[0] < 1.2e-38 && limits[2] < 1.2e-38 && limits[1] > 1e38, "{limits:?}");
     }
 
     #[test]
