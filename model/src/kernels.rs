@@ -28,6 +28,20 @@ fn fused_ok(x: &Tensor) -> bool {
     x.device().is_cpu() && x.dtype() == DType::F32 && x.rank() >= 1 && x.dim(D::Minus1).map(|d| d > 0).unwrap_or(false)
 }
 
+/// `op` on a contiguous copy of `x` where the fused kernel applies (f32 on
+/// the CPU), `composed(x)` elsewhere.
+fn fused_or(
+    x: &Tensor,
+    op: impl CustomOp1 + Send + Sync + 'static,
+    composed: impl FnOnce(&Tensor) -> Result<Tensor>,
+) -> Result<Tensor> {
+    if fused_ok(x) {
+        x.contiguous()?.apply_op1(op)
+    } else {
+        composed(x)
+    }
+}
+
 /// The contiguous f32 data of a CPU tensor's storage under `layout`.
 fn f32_data<'a>(storage: &'a CpuStorage, layout: &Layout, what: &str) -> Result<&'a [f32]> {
     let (start, end) = layout
@@ -170,11 +184,7 @@ impl CustomOp2 for SoftmaxBackward {
 
 /// Softmax over the last dim (differentiable).
 pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
-    if fused_ok(x) {
-        x.contiguous()?.apply_op1(Softmax)
-    } else {
-        softmax_composed(x)
-    }
+    fused_or(x, Softmax, softmax_composed)
 }
 
 /// The composed reference: the max is detached, since softmax is invariant
@@ -274,11 +284,7 @@ impl CustomOp3 for LayerNormBackward {
 
 /// Layer norm over the last dim without affine (differentiable).
 pub fn layer_norm_last_dim(x: &Tensor, eps: f64) -> Result<Tensor> {
-    if fused_ok(x) {
-        x.contiguous()?.apply_op1(LayerNorm { eps: eps as f32 })
-    } else {
-        layer_norm_composed(x, eps)
-    }
+    fused_or(x, LayerNorm { eps: eps as f32 }, |x| layer_norm_composed(x, eps))
 }
 
 /// The composed reference.
@@ -353,11 +359,7 @@ impl CustomOp2 for GeluTanhBackward {
 /// computed as `x * sigmoid(2 sqrt(2/pi) (x + 0.044715 x^3))`, the same
 /// function since `(1 + tanh(z)) / 2 = sigmoid(2z)` (differentiable).
 pub fn gelu_tanh(x: &Tensor) -> Result<Tensor> {
-    if fused_ok(x) {
-        x.contiguous()?.apply_op1(GeluTanh)
-    } else {
-        gelu_tanh_composed(x)
-    }
+    fused_or(x, GeluTanh, gelu_tanh_composed)
 }
 
 /// The composed reference (candle's `gelu` calls libm `tanhf` per element,
