@@ -100,13 +100,19 @@ fn max8(xs: &[f32]) -> f32 {
 /// `exp` of every element, in place: Cephes' `expf` (range reduction by
 /// `ln 2` in two parts, degree-6 polynomial, exponent built from bits) written
 /// without branches so that the loop vectorises; libm's `expf` is a scalar call
-/// per element and was 7 % of a denoising step. Inputs are clamped to
-/// [-87.3, 88] (results 1.2e-38 ..= 1.7e38: softmax and sigmoid only need the
-/// limits to be tiny and huge). Relative error below 2.5e-7 (test).
+/// per element and was 7 % of a denoising step. Relative error below 2.5e-7
+/// on [-87.3, 88] (test); above 88 the result is exp(88) = 1.7e38 (softmax
+/// and sigmoid only need it huge); below -87.3 it is exactly 0. libm would
+/// give subnormals down to -103.9, and a masked attention score (bias -1e9)
+/// must give 0, not the smallest normal: divided by the row sum that becomes
+/// a subnormal, and every later multiply with it is ~100x slower on x86 (a
+/// clamp-only version made training 7x slower on padded instructions).
 fn exp_in_place(xs: &mut [f32]) {
     const ROUND: f32 = 12_582_912.0; // 1.5 * 2^23: x + ROUND - ROUND rounds to an integer
+    const LOWEST: f32 = -87.336_55; // exp(LOWEST) = 1.18e-38, the smallest normal f32
     for v in xs.iter_mut() {
-        let x = v.clamp(-87.336_55, 88.0);
+        let input = *v;
+        let x = input.clamp(LOWEST, 88.0);
         let t = x * std::f32::consts::LOG2_E + ROUND;
         // t's low mantissa bits hold the rounded integer: a bit cast, where
         // `n as i32` (saturating, NaN-checked) would stop the loop vectorising.
@@ -118,7 +124,8 @@ fn exp_in_place(xs: &mut [f32]) {
             * r
             + 5.000_000_1e-1;
         let y = p * r * r + r + 1.0;
-        *v = y * f32::from_bits(((n_bits + 127) as u32) << 23);
+        let e = y * f32::from_bits(((n_bits + 127) as u32) << 23);
+        *v = if input < LOWEST { 0.0 } else { e };
     }
 }
 
@@ -481,9 +488,20 @@ mod tests {
             let rel = ((y as f64 - want) / want).abs();
             assert!(rel < 2.5e-7, "exp({x}) = {y}, want {want} (relative error {rel:e})");
         }
-        let mut limits = vec![-1e4f32, 1e4, f32::NEG_INFINITY];
+        let mut limits = vec![-1e9f32, -88.0, f32::NEG_INFINITY, 1e4, f32::NAN];
         exp_in_place(&mut limits);
-        assert!(limits[0] < 1.2e-38 && limits[2] < 1.2e-38 && limits[1] > 1e38, "{limits:?}");
+        assert_eq!(&limits[..3], &[0.0, 0.0, 0.0], "below the normal range exp must be exactly 0 (no subnormals)");
+        assert!(limits[3] > 1e38 && limits[4].is_nan(), "{limits:?}");
+    }
+
+    /// A masked key (score bias -1e9) gets probability exactly 0 and no
+    /// probability is subnormal (subnormals slow every later multiply).
+    #[test]
+    fn softmax_of_masked_scores_is_exactly_zero() {
+        let x = Tensor::new(&[[0.5f32, -1e9, 1.0, -1e9, -80.0]], &Device::Cpu).unwrap();
+        let p: Vec<f32> = softmax_last_dim(&x).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        assert_eq!((p[1], p[3]), (0.0, 0.0), "{p:?}");
+        assert!(p.iter().all(|v| *v == 0.0 || v.is_normal()), "subnormal probability in {p:?}");
     }
 
     #[test]
