@@ -55,6 +55,8 @@ pub struct Reply {
     pub queue_ms: f64,
     /// Jobs computed together with this one (including it).
     pub batch_size: usize,
+    /// Wall time of the backend computing the whole batch (0 if dropped before compute).
+    pub batch_compute_ms: f64,
 }
 
 #[derive(Debug, Clone)]
@@ -211,6 +213,7 @@ fn run_worker<B: Backend>(shared: Arc<Shared>, mut backend: B) {
                     result: Err(PlanError::DeadlineExceeded { waited_ms }),
                     queue_ms: waited_ms,
                     batch_size: 0,
+                    batch_compute_ms: 0.0,
                 });
                 continue;
             }
@@ -222,7 +225,9 @@ fn run_worker<B: Backend>(shared: Arc<Shared>, mut backend: B) {
         let jobs: Vec<PlanJob> = live.iter().map(|p| p.job.clone()).collect();
         let batch_size = jobs.len();
         metrics::histogram!("worldfly_batch_size").record(batch_size as f64);
+        let compute_started = Instant::now();
         let outcome = std::panic::catch_unwind(AssertUnwindSafe(|| backend.run_batch(&jobs)));
+        let batch_compute_ms = ms(compute_started.elapsed());
         let mut results = match outcome {
             Ok(results) if results.len() == batch_size => results,
             Ok(results) => {
@@ -237,7 +242,7 @@ fn run_worker<B: Backend>(shared: Arc<Shared>, mut backend: B) {
         for (p, result) in live.into_iter().zip(results.drain(..)) {
             let queue_ms = ms(started - p.enqueued);
             metrics::histogram!("worldfly_queue_duration_seconds").record(queue_ms / 1e3);
-            let _ = p.reply.send(Reply { result, queue_ms, batch_size });
+            let _ = p.reply.send(Reply { result, queue_ms, batch_size, batch_compute_ms });
         }
     }
     tracing::info!(thread = std::thread::current().name().unwrap_or("?"), "model thread: queue closed and drained, exiting");

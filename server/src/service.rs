@@ -137,6 +137,7 @@ impl PlannerService {
                 decode_ms,
                 total_ms: ms(received.elapsed()),
                 batch_size: reply.batch_size as u32,
+                batch_compute_ms: reply.batch_compute_ms,
             }),
             model_id: ready.info.model_id.clone(),
             instruction_truncated,

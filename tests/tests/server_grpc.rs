@@ -47,6 +47,10 @@ async fn plan_returns_a_chunk_and_decodable_future_frames() {
     }
     let timing = resp.timing.unwrap();
     assert!(timing.total_ms > 0.0 && timing.denoise_ms > 0.0 && timing.batch_size >= 1);
+    // The batch's compute covers this request's own stages and fits in its total.
+    let own = timing.text_ms + timing.encode_ms + timing.denoise_ms + timing.decode_ms;
+    assert!(timing.batch_compute_ms >= own, "batch compute {} < own stages {own}", timing.batch_compute_ms);
+    assert!(timing.queue_ms + timing.batch_compute_ms <= timing.total_ms, "{timing:?}");
     assert_eq!(resp.denoising_steps, 2);
     assert_eq!(resp.seed, 1);
 

@@ -4,12 +4,25 @@
 //! clients. Each client plays an episode: one new frame per step, the two
 //! older ones repeated, the same instruction throughout, so the caches behave
 //! as in an evaluation. Prints p50 / p99 latency, throughput, mean batch size
-//! and the server overhead (total minus model time) per call.
+//! and, per call, the server overhead: total minus queueing minus the wall
+//! time of the model computing the call's batch (`Timing.batch_compute_ms`),
+//! i.e. what validation, image decoding and resizing, the hand-over to the
+//! model thread and the reply cost. The last column is the part of that batch
+//! time spent on batch-mates' text/frame encodes (a call waits for them, but
+//! its own stage timings do not include them).
 
 use std::time::{Duration, Instant};
 
 use worldfly_proto::v1::{PlanOptions, PlanRequest};
 use worldfly_tests::{client, rgb8_frames, start_server, write_random_model_dir};
+
+/// One call as the client saw it.
+struct Sample {
+    wall_ms: f64,
+    batch_size: f64,
+    overhead_ms: f64,
+    batch_mates_ms: f64,
+}
 
 fn percentile(sorted: &[f64], q: f64) -> f64 {
     if sorted.is_empty() {
@@ -32,7 +45,10 @@ async fn bench() -> Result<(), Box<dyn std::error::Error>> {
     let dir = tempfile::tempdir()?;
     write_random_model_dir(dir.path(), &preset, worldfly_model::Variant::WorldFly, 7)?;
     println!("plan-bench: preset {preset}, {steps} denoising steps, {per_client} Plans per client, 224x224 RGB8 frames");
-    println!("{:>8} {:>10} {:>10} {:>12} {:>11} {:>13}", "clients", "p50 ms", "p99 ms", "plans/s", "mean batch", "overhead ms");
+    println!(
+        "{:>8} {:>10} {:>10} {:>12} {:>11} {:>13} {:>16}",
+        "clients", "p50 ms", "p99 ms", "plans/s", "mean batch", "overhead ms", "batch-mates ms"
+    );
     let mut single_throughput = None;
     for clients in [1usize, 8] {
         let server = start_server(dir.path(), |a| {
@@ -65,8 +81,13 @@ async fn bench() -> Result<(), Box<dyn std::error::Error>> {
                     let resp = c.plan(request).await?.into_inner();
                     let wall = t.elapsed().as_secs_f64() * 1e3;
                     let timing = resp.timing.unwrap_or_default();
-                    let model = timing.text_ms + timing.encode_ms + timing.denoise_ms + timing.decode_ms + timing.queue_ms;
-                    out.push((wall, timing.batch_size as f64, timing.total_ms - model));
+                    let own_stages = timing.text_ms + timing.encode_ms + timing.denoise_ms + timing.decode_ms;
+                    out.push(Sample {
+                        wall_ms: wall,
+                        batch_size: timing.batch_size as f64,
+                        overhead_ms: timing.total_ms - timing.queue_ms - timing.batch_compute_ms,
+                        batch_mates_ms: timing.batch_compute_ms - own_stages,
+                    });
                 }
                 Ok::<_, tonic::Status>(out)
             }));
@@ -76,13 +97,13 @@ async fn bench() -> Result<(), Box<dyn std::error::Error>> {
             samples.extend(t.await??);
         }
         let elapsed = started.elapsed().as_secs_f64();
-        let mut lat: Vec<f64> = samples.iter().map(|s| s.0).collect();
+        let mut lat: Vec<f64> = samples.iter().map(|s| s.wall_ms).collect();
         lat.sort_by(f64::total_cmp);
         let throughput = samples.len() as f64 / elapsed;
-        let batch = samples.iter().map(|s| s.1).sum::<f64>() / samples.len() as f64;
-        let overhead = samples.iter().map(|s| s.2).sum::<f64>() / samples.len() as f64;
+        let mean = |f: fn(&Sample) -> f64| samples.iter().map(f).sum::<f64>() / samples.len() as f64;
+        let (batch, overhead, mates) = (mean(|s| s.batch_size), mean(|s| s.overhead_ms), mean(|s| s.batch_mates_ms));
         println!(
-            "{clients:>8} {:>10.1} {:>10.1} {throughput:>12.2} {batch:>11.2} {overhead:>13.2}",
+            "{clients:>8} {:>10.1} {:>10.1} {throughput:>12.2} {batch:>11.2} {overhead:>13.2} {mates:>16.2}",
             percentile(&lat, 0.5),
             percentile(&lat, 0.99)
         );
