@@ -9,8 +9,12 @@ every block, self-attention, branch cross-attention in every N-th layer (keys
 and values from the other branch's normed block input), text cross-attention
 (keys/values computed once per request, as ours), GELU-tanh MLP, adaLN heads.
 Random weights: only the time matters. Times the 10-step Euler loop at batch 1
-(the `denoise` part of `worldfly-model bench`'s full plan) and one step at
-batch 1 and 8.
+(the `denoise` part of `worldfly-model bench`'s full plan), one step at batch 1
+and 8, and a full plan without the text encoder: the conv VAE encoder of the
+config's `codec` (model/src/codec/conv_vae.rs: conv_in, per level ResBlocks and
+a stride-2 conv, mid ResBlock, GroupNorm, SiLU, conv_out) on the 3 history
+frames, then the 10-step loop. Ours also runs the T5 text encoder (~2 ms) in
+its full plan.
 
     python3 model/bench/torch_eager_denoiser.py models/worldfly-small/config.json --threads 1
 """
@@ -110,6 +114,43 @@ class Denoiser(nn.Module):
         return vw, va
 
 
+class Res(nn.Module):
+    """Pre-activation residual block: GroupNorm -> SiLU -> conv, twice, 1x1 skip conv if widths differ."""
+
+    def __init__(s, i, o, groups):
+        super().__init__()
+        s.n1, s.c1 = nn.GroupNorm(groups, i, eps=1e-6), nn.Conv2d(i, o, 3, padding=1)
+        s.n2, s.c2 = nn.GroupNorm(groups, o, eps=1e-6), nn.Conv2d(o, o, 3, padding=1)
+        s.skip = nn.Conv2d(i, o, 1) if i != o else None
+
+    def forward(s, x):
+        h = s.c2(F.silu(s.n2(s.c1(F.silu(s.n1(x))))))
+        return (s.skip(x) if s.skip is not None else x) + h
+
+
+class FrameEncoder(nn.Module):
+    """The conv VAE encoder; returns the posterior mean (what a plan uses)."""
+
+    def __init__(s, vc):
+        super().__init__()
+        base, mult, g = vc["base_channels"], vc["channel_multipliers"], vc["norm_groups"]
+        s.lc = vc["latent_channels"]
+        s.conv_in = nn.Conv2d(3, base * mult[0], 3, padding=1)
+        layers, ch = [], base * mult[0]
+        for i, m in enumerate(mult):
+            for _ in range(vc["num_res_blocks"]):
+                layers.append(Res(ch, base * m, g))
+                ch = base * m
+            if i + 1 < len(mult):
+                layers.append(nn.Conv2d(ch, ch, 3, stride=2, padding=1))
+        s.body, s.mid = nn.Sequential(*layers), Res(ch, ch, g)
+        s.norm, s.out = nn.GroupNorm(g, ch, eps=1e-6), nn.Conv2d(ch, 2 * s.lc, 3, padding=1)
+
+    def forward(s, frames):
+        h = s.mid(s.body(s.conv_in(frames * 2 - 1)))
+        return s.out(F.silu(s.norm(h)))[:, : s.lc]
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("config")
@@ -153,6 +194,17 @@ def main():
                 fut, act = fut - vw / 10, act - va / 10
 
         print(f"torch eager 10-step Euler loop, batch 1: {med(plan, a.iters) * 1e3:.1f} ms ({a.threads} threads)")
+
+        vc = c["codec"]["config"]
+        enc = FrameEncoder(vc).eval()
+        frames = torch.rand(L, 3, *vc["image_size"])
+
+        def full_plan():
+            enc(frames)
+            plan()
+
+        print(f"torch eager frame encode, {L} frames: {med(lambda: enc(frames), a.iters) * 1e3:.1f} ms ({a.threads} threads)")
+        print(f"torch eager full plan (encode {L} frames + 10-step loop, no text encoder), batch 1: {med(full_plan, a.iters) * 1e3:.1f} ms ({a.threads} threads)")
 
 
 if __name__ == "__main__":
