@@ -13,12 +13,12 @@
 //! ```
 //!
 //! No attention blocks: at 64x64 they buy little and cost the encode latency
-//! budget (a few ms per frame on CPU). Inference runs candle's `conv2d`
-//! kernel; training runs the same convolutions as im2col built from
-//! differentiable ops (see `Conv`), because candle's conv backward
-//! (`conv_transpose2d` on CPU) is far slower than its forward. Upsampling is
-//! nearest x2 by broadcast + reshape. Every op on the training path has a
-//! backward in candle 0.11: `pad_with_zeros`, `index_select`, `matmul`,
+//! budget (a few ms per frame on CPU). Every convolution is im2col plus one
+//! matmul (see `Conv` and the `im2col` module), for training and inference
+//! alike: candle's conv backward (`conv_transpose2d` on CPU) is far slower
+//! than its forward, and its forward's gather was slow at these shapes.
+//! Upsampling is nearest x2 by broadcast + reshape. Every op on the training
+//! path has a backward: the im2col kernel's own (col2im), `matmul`,
 //! `broadcast_as`, `candle_nn::GroupNorm` (composed from elementary ops, not
 //! a fused kernel), `silu`, `exp`. The gradient test in `tests/codec_vae.rs`
 //! guards this.
@@ -40,6 +40,8 @@ use std::path::Path;
 
 use candle_core::{bail, DType, Device, Result, Tensor, Var, D};
 use candle_nn::{Conv2d, Conv2dConfig, GroupNorm, Module, VarBuilder, VarMap};
+
+use super::im2col::{im2col, Im2ColParams};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
@@ -276,15 +278,12 @@ fn conv(in_c: usize, out_c: usize, kernel: usize, stride: usize, vb: VarBuilder)
     })
 }
 
-/// A `kernel x kernel` convolution ("same" padding, stride 1 or 2) with two
-/// execution paths computing the same function from the same weights:
-///
-/// * inference: candle's `conv2d` kernel (tiled im2col + gemm), the fastest
-///   forward on CPU;
-/// * training: im2col written with differentiable tensor ops (`pad`, one
-///   `index_select` gather, one batched matmul). candle's `conv2d` backward goes
-///   through `conv_transpose2d`, whose CPU kernel made a training step about
-///   10x its forward; here the backward is one index_add plus gemms.
+/// A `kernel x kernel` convolution ("same" padding, stride 1 or 2), run as
+/// im2col ([`super::im2col`]) and one matmul with the flattened weight, for
+/// training and inference alike. Why not candle's `conv2d`: its backward
+/// goes through `conv_transpose2d`, whose CPU kernel made a training step
+/// about 10x its forward, and its forward's im2col gather was most of the
+/// encoder's time at these channel counts (see the `im2col` module docs).
 #[derive(Debug, Clone)]
 struct Conv {
     inner: Conv2d,
@@ -293,13 +292,9 @@ struct Conv {
 }
 
 impl Conv {
-    fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        if !train {
-            return self.inner.forward(x);
-        }
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let (b, c, h, w) = x.dims4()?;
-        let k = self.kernel;
-        let s = self.stride;
+        let (k, s) = (self.kernel, self.stride);
         if h % s != 0 || w % s != 0 {
             bail!("conv: input {h}x{w} not divisible by stride {s}")
         }
@@ -309,29 +304,9 @@ impl Conv {
         let cols = if k == 1 && s == 1 {
             x.reshape((b, c, h * w))?
         } else {
-            let p = k / 2;
-            let (hp, wp) = (h + 2 * p, w + 2 * p);
-            let xp = x
-                .pad_with_zeros(2, p, p)?
-                .pad_with_zeros(3, p, p)?
-                .reshape((b, c, hp * wp))?;
-            // One gather builds every tap: index [tap, oy, ox] -> padded
-            // pixel; its backward is a single index_add (scatter).
-            let mut idx = Vec::with_capacity(k * k * oh * ow);
-            for dy in 0..k {
-                for dx in 0..k {
-                    for oy in 0..oh {
-                        for ox in 0..ow {
-                            idx.push(((oy * s + dy) * wp + ox * s + dx) as u32);
-                        }
-                    }
-                }
-            }
-            let idx = Tensor::from_vec(idx, k * k * oh * ow, x.device())?;
-            // [B, C, k*k*oh*ow] -> [B, C*k*k, oh*ow]; matches the weight
-            // layout [O, C, k, k] flattened to [O, C*k*k].
-            xp.index_select(&idx, 2)?.reshape((b, c * k * k, oh * ow))?
+            im2col(x, Im2ColParams { kernel: k, stride: s, padding: k / 2 })?
         };
+        // [O, C*k*k] x [B, C*k*k, oh*ow] -> [B, O, oh*ow]: already NCHW.
         let wm = weight.reshape((o, c * k * k))?;
         let y = wm.broadcast_matmul(&cols)?.reshape((b, o, oh, ow))?;
         match self.inner.bias() {
@@ -380,11 +355,11 @@ impl ResBlock {
 }
 
 impl ResBlock {
-    fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        let h = self.conv1.forward(&self.norm1.forward(x)?.silu()?, train)?;
-        let h = self.conv2.forward(&self.norm2.forward(&h)?.silu()?, train)?;
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let h = self.conv1.forward(&self.norm1.forward(x)?.silu()?)?;
+        let h = self.conv2.forward(&self.norm2.forward(&h)?.silu()?)?;
         match &self.skip {
-            Some(skip) => skip.forward(x, train)? + h,
+            Some(skip) => skip.forward(x)? + h,
             None => x + h,
         }
     }
@@ -442,18 +417,18 @@ impl Encoder {
     }
 
     /// `x` in `[-1, 1]` -> moments `[B, 2C, h, w]`.
-    fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        let mut h = self.conv_in.forward(x, train)?;
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let mut h = self.conv_in.forward(x)?;
         for level in &self.levels {
             for block in &level.res {
-                h = block.forward(&h, train)?;
+                h = block.forward(&h)?;
             }
             if let Some(down) = &level.resample {
-                h = down.forward(&h, train)?;
+                h = down.forward(&h)?;
             }
         }
-        let h = self.mid.forward(&h, train)?;
-        self.conv_out.forward(&self.norm_out.forward(&h)?.silu()?, train)
+        let h = self.mid.forward(&h)?;
+        self.conv_out.forward(&self.norm_out.forward(&h)?.silu()?)
     }
 }
 
@@ -501,18 +476,18 @@ impl Decoder {
     }
 
     /// Raw latents `[B, C, h, w]` -> image in `[-1, 1]` (unclamped).
-    fn forward(&self, z: &Tensor, train: bool) -> Result<Tensor> {
-        let h = self.conv_in.forward(z, train)?;
-        let mut h = self.mid.forward(&h, train)?;
+    fn forward(&self, z: &Tensor) -> Result<Tensor> {
+        let h = self.conv_in.forward(z)?;
+        let mut h = self.mid.forward(&h)?;
         for level in &self.levels {
             for block in &level.res {
-                h = block.forward(&h, train)?;
+                h = block.forward(&h)?;
             }
             if let Some(up) = &level.resample {
-                h = up.forward(&upsample2x(&h)?, train)?;
+                h = up.forward(&upsample2x(&h)?)?;
             }
         }
-        self.conv_out.forward(&self.norm_out.forward(&h)?.silu()?, train)
+        self.conv_out.forward(&self.norm_out.forward(&h)?.silu()?)
     }
 }
 
@@ -689,7 +664,7 @@ impl ConvVae {
 
     fn moments(&self, frames: &Tensor) -> Result<(Tensor, Tensor)> {
         let x = self.prepare_frames(frames)?;
-        let m = self.encoder.forward(&x, true)?;
+        let m = self.encoder.forward(&x)?;
         let c = self.cfg.latent_channels;
         let mean = m.narrow(1, 0, c)?;
         let logvar = m.narrow(1, c, c)?.clamp(LOGVAR_RANGE.0, LOGVAR_RANGE.1)?;
@@ -700,7 +675,7 @@ impl ConvVae {
     /// `[B, 3, H, W]` in `[0, 1]`.
     pub fn encode_raw(&self, frames: &Tensor) -> Result<Tensor> {
         let x = self.prepare_frames(frames)?;
-        let m = self.encoder.forward(&x, false)?;
+        let m = self.encoder.forward(&x)?;
         m.narrow(1, 0, self.cfg.latent_channels)
     }
 
@@ -716,7 +691,7 @@ impl ConvVae {
                 z.dims()
             )
         }
-        self.decoder.forward(&z.to_dtype(self.dtype)?, false)?.affine(0.5, 0.5)
+        self.decoder.forward(&z.to_dtype(self.dtype)?)?.affine(0.5, 0.5)
     }
 
     fn stats_4d(&self) -> Result<(Tensor, Tensor)> {
@@ -780,7 +755,7 @@ impl ConvVae {
         }
         let std = (&logvar * 0.5)?.exp()?;
         let z = (&mean + (std * noise.to_dtype(self.dtype)?)?)?;
-        let recon_frames = self.decoder.forward(&z, true)?.affine(0.5, 0.5)?;
+        let recon_frames = self.decoder.forward(&z)?.affine(0.5, 0.5)?;
         let target = frames.to_dtype(self.dtype)?;
         let diff = (recon_frames - target)?;
         let recon = match self.cfg.recon_loss {

@@ -21,6 +21,7 @@
 //! variance whatever codec produced them.
 
 pub mod conv_vae;
+pub mod im2col;
 pub mod ltx;
 pub mod metrics;
 
