@@ -175,3 +175,20 @@ fn pad_batch_pads_to_longest_with_mask() {
         Err(TextError::EmptyInput { field: "batch" })
     ));
 }
+
+/// The guard against the Unigram trainer's failure on templated corpora
+/// (pieces seeded from distinct words only: "intersection" came out as
+/// letters): every word of this corpus is frequent, so with room in the
+/// vocabulary each must be one token, and punctuation its own token.
+#[test]
+fn frequent_words_of_a_templated_corpus_are_single_tokens() {
+    let mut corpus = corpus();
+    corpus.push("turn left, then stop at the bridge.".to_string());
+    let tok = InstructionTokenizer::train(&corpus, 400, 0).unwrap();
+    let enc = tok.encode("fly forward until you reach the second intersection", 64).unwrap();
+    // 8 words + EOS.
+    assert_eq!(enc.ids.len(), 9, "{:?}", tok.inner().encode("fly forward until you reach the second intersection", false).unwrap().get_tokens());
+    let enc = tok.encode("turn left, then stop at the bridge.", 64).unwrap();
+    // 7 words + 2 punctuation marks + EOS.
+    assert_eq!(enc.ids.len(), 10, "{:?}", tok.inner().encode("turn left, then stop at the bridge.", false).unwrap().get_tokens());
+}

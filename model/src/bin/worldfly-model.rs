@@ -215,7 +215,10 @@ fn bench(preset: &str, variant: &str, iters: usize, batch: usize) -> Result<()> 
     WorldFly::write_untrained(&dir, cfg.clone(), 0)?;
     let model = WorldFly::load(&dir, &dev)?;
     let _ = std::fs::remove_dir_all(&dir);
-    let instruction = "fly forward along the street and turn left at the second intersection then stop near the tall tower";
+    // A training-corpus instruction of typical length (the corpus averages
+    // 35 words; a short one would under-state the text encoder and the text
+    // cross-attention).
+    let instruction = "Make a right turn at the crossing where you start onto Alder Street, and then head straight on for about 175 meters. After that, stop at the far end of Alder Street.";
     let (w, h) = (cfg.image_width, cfg.image_height);
     let frame = |s: u8| {
         FrameInput::Rgb8(Rgb8Image { width: w, height: h, data: (0..w * h * 3).map(|i| (i as u8).wrapping_mul(s)).collect() })
@@ -231,6 +234,7 @@ fn bench(preset: &str, variant: &str, iters: usize, batch: usize) -> Result<()> 
     // One denoiser evaluation at batch 1 and at `batch`.
     let db = cfg.dual_branch();
     let text = model.encode_instruction(instruction)?;
+    println!("instruction of the plan and step measurements: {} tokens", text.tokens);
     let history = model.encode_frames(&request(1, false).frames)?;
     let tm = model.transformer();
     for b in [1usize, batch] {
@@ -294,8 +298,12 @@ fn bench(preset: &str, variant: &str, iters: usize, batch: usize) -> Result<()> 
     let t5 = T5TextEncoder::new(&cfg.text, vb.pp("text"))?;
     let den = DualBranchTransformer::new(&db, vb.pp("transformer"))?;
     let mut opt = candle_nn::AdamW::new(vm.all_vars(), candle_nn::ParamsAdamW { lr: 1e-4, ..Default::default() })?;
+    // The trainer pads each batch to its longest instruction, which in a
+    // batch of 16 corpus instructions is nearly always the cap: so does this.
     let tok = model.tokenizer().encode(instruction, cfg.max_instruction_tokens)?;
-    let batch_tok = vec![tok; batch];
+    let long = model.tokenizer().encode(&format!("{instruction} {instruction} {instruction}"), cfg.max_instruction_tokens)?;
+    let mut batch_tok = vec![tok.clone(); batch];
+    batch_tok[0] = long;
     let (ids, mask) = worldfly_model::text::pad_batch(&batch_tok, model.tokenizer().pad_id(), &dev)?;
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let (c, lh, lw) = (cfg.latent_channels, cfg.latent_height, cfg.latent_width);
@@ -312,7 +320,11 @@ fn bench(preset: &str, variant: &str, iters: usize, batch: usize) -> Result<()> 
         opt.backward_step(&loss.total)?;
         Ok(())
     })?;
-    println!("training step (T5 + denoiser fwd/bwd + AdamW), batch {batch}: {:.0} ms", t * 1e3);
+    println!(
+        "training step (T5 + denoiser fwd/bwd + AdamW), batch {batch}, text padded to {} tokens: {:.0} ms",
+        ids.dim(1)?,
+        t * 1e3
+    );
     let (tp, wp, ap) = cfg.parameter_counts();
     println!("parameters: text {}, world {}, action {}", millions(tp), millions(wp), millions(ap));
     Ok(())

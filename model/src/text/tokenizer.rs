@@ -9,10 +9,12 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use candle_core::{Device, Tensor};
-use tokenizers::models::unigram::{Unigram, UnigramTrainer};
+use tokenizers::models::bpe::{BpeTrainer, BPE};
 use tokenizers::models::TrainerWrapper;
 use tokenizers::normalizers::{replace::ReplacePattern, Replace, Sequence, Strip, NFKC};
 use tokenizers::pre_tokenizers::metaspace::{Metaspace, PrependScheme};
+use tokenizers::pre_tokenizers::punctuation::Punctuation;
+use tokenizers::pre_tokenizers::sequence::Sequence as PreSequence;
 use tokenizers::processors::template::TemplateProcessing;
 use tokenizers::{AddedToken, Tokenizer};
 
@@ -180,15 +182,23 @@ impl InstructionTokenizer {
         result
     }
 
-    /// Trains a T5-style Unigram tokenizer on the instruction corpus.
+    /// Trains a BPE tokenizer with T5's conventions on the instruction corpus.
     ///
-    /// Pipeline as T5's sentencepiece model: NFKC, runs of spaces collapsed, trimmed,
-    /// Metaspace (`▁`) pre-tokenizer, Unigram pieces; `<pad>` = 0, `</s>` = 1,
-    /// `<unk>` = 2. `vocab_size` counts the special tokens; a small corpus may yield
-    /// fewer pieces. The Unigram EM in `tokenizers` iterates hash maps with random
-    /// state, so the trained pieces are canonicalised (sorted by score, ties by piece)
-    /// and the corpus is fed in an order fixed by `seed`; the same corpus and seed give
-    /// the same `tokenizer.json` (tested).
+    /// Pipeline: NFKC, runs of spaces collapsed, trimmed; Metaspace (`▁`) then
+    /// punctuation split off; BPE merges up to `vocab_size` (specials included;
+    /// a small corpus may yield fewer); `<pad>` = 0, `</s>` = 1, `<unk>` = 2.
+    ///
+    /// Why BPE and not T5's Unigram: `tokenizers`' Unigram trainer seeds its
+    /// pieces from the *distinct* words of the corpus and drops pieces seen
+    /// once there, so on a templated corpus (the simulator's ~200 distinct
+    /// words) it kept no whole word that no other word contains: 265 pieces
+    /// whatever `vocab_size` was asked, "crossing" as `c r o s s ing`, 97
+    /// tokens per instruction on average (35 words), batches padded to ~158.
+    /// BPE merges by corpus frequency: every frequent word is one token
+    /// (about 1.1 tokens per word), an unseen word falls back to sub-words.
+    /// BPE training is deterministic; the corpus is still fed in an order
+    /// fixed by `seed`, and the same corpus and seed give the same
+    /// `tokenizer.json` (tested).
     pub fn train(corpus: &[String], vocab_size: usize, seed: u64) -> Result<Self, TextError> {
         if corpus.iter().all(|s| s.trim().is_empty()) {
             return Err(TextError::EmptyInput { field: "corpus" });
@@ -200,7 +210,8 @@ impl InstructionTokenizer {
             });
         }
         let train_err = |e: tokenizers::Error| TextError::Train(e.to_string());
-        let mut tok = Tokenizer::new(Unigram::default());
+        let bpe = BPE::builder().unk_token(UNK_TOKEN.to_string()).build().map_err(train_err)?;
+        let mut tok = Tokenizer::new(bpe);
         let collapse =
             Replace::new(ReplacePattern::Regex(" {2,}".into()), " ").map_err(train_err)?;
         tok.with_normalizer(Some(Sequence::new(vec![
@@ -209,7 +220,10 @@ impl InstructionTokenizer {
             Strip::new(true, true).into(),
         ])))
         .map_err(train_err)?;
-        tok.with_pre_tokenizer(Some(Metaspace::new('▁', PrependScheme::Always, true)));
+        tok.with_pre_tokenizer(Some(PreSequence::new(vec![
+            Metaspace::new('▁', PrependScheme::Always, true).into(),
+            Punctuation::default().into(),
+        ])));
         tok.with_decoder(Some(tokenizers::decoders::metaspace::Metaspace::new(
             '▁',
             PrependScheme::Always,
@@ -219,18 +233,15 @@ impl InstructionTokenizer {
             .iter()
             .map(|t| AddedToken::from(*t, true))
             .collect::<Vec<_>>();
-        let trainer = UnigramTrainer::builder()
+        let trainer = BpeTrainer::builder()
             .show_progress(false)
-            .vocab_size(vocab_size as u32)
+            .vocab_size(vocab_size)
             .special_tokens(specials)
-            .unk_token(Some(UNK_TOKEN.to_string()))
-            .build()
-            .map_err(|e| TextError::Train(e.to_string()))?;
-        let mut trainer = TrainerWrapper::UnigramTrainer(trainer);
+            .build();
+        let mut trainer = TrainerWrapper::BpeTrainer(trainer);
         let ordered = seeded_order(corpus, seed);
         tok.train(&mut trainer, ordered.into_iter())
             .map_err(train_err)?;
-        canonicalise_unigram(&mut tok)?;
         let template = TemplateProcessing::builder()
             .try_single(format!("$A {EOS_TOKEN}"))
             .and_then(|b| b.try_pair(format!("$A {EOS_TOKEN} $B {EOS_TOKEN}")))
@@ -266,29 +277,6 @@ fn seeded_order(corpus: &[String], seed: u64) -> Vec<String> {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     lines.shuffle(&mut rng);
     lines
-}
-
-/// Rebuilds the trained Unigram model with specials first and the other pieces sorted
-/// by (score rounded to 1e-6, piece): removes the hash-order dependence of ties.
-fn canonicalise_unigram(tok: &mut Tokenizer) -> Result<(), TextError> {
-    let tokenizers::models::ModelWrapper::Unigram(model) = tok.get_model() else {
-        return Err(TextError::Train(
-            "trainer did not produce a Unigram model".into(),
-        ));
-    };
-    let specials = [PAD_TOKEN, EOS_TOKEN, UNK_TOKEN];
-    let mut pieces: Vec<(String, f64)> = model
-        .iter()
-        .filter(|(p, _)| !specials.contains(&p.as_str()))
-        .map(|(p, s)| (p.clone(), (s * 1e6).round() / 1e6))
-        .collect();
-    pieces.sort_by(|a, b| b.1.total_cmp(&a.1).then_with(|| a.0.cmp(&b.0)));
-    let mut vocab: Vec<(String, f64)> = specials.iter().map(|s| (s.to_string(), 0.0)).collect();
-    vocab.extend(pieces);
-    let rebuilt = Unigram::from(vocab, Some(2), model.byte_fallback())
-        .map_err(|e| TextError::Train(e.to_string()))?;
-    tok.with_model(rebuilt);
-    Ok(())
 }
 
 /// Pads a batch to its longest sequence with `pad_id`.
