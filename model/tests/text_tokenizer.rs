@@ -1,7 +1,7 @@
 //! Instruction tokenizer: training, save/load, truncation, padding, errors.
 
 use candle_core::Device;
-use worldfly_model::text::{pad_batch, InstructionTokenizer, TextError, TokenizedInstruction};
+use worldfly_model::text::{pad_batch, InstructionTokenizer, TextError, TokenizedInstruction, TokenizerModel};
 
 fn corpus() -> Vec<String> {
     let actions = [
@@ -191,4 +191,20 @@ fn frequent_words_of_a_templated_corpus_are_single_tokens() {
     let enc = tok.encode("turn left, then stop at the bridge.", 64).unwrap();
     // 7 words + 2 punctuation marks + EOS.
     assert_eq!(enc.ids.len(), 10, "{:?}", tok.inner().encode("turn left, then stop at the bridge.", false).unwrap().get_tokens());
+}
+
+/// The Unigram model (kept to reproduce the bundled model's tokenizer)
+/// still trains deterministically with T5's special ids, and shows the
+/// failure the default BPE avoids.
+#[test]
+fn unigram_model_is_deterministic_and_splits_rare_words() {
+    let a = InstructionTokenizer::train_with(TokenizerModel::Unigram, &corpus(), 150, 3).unwrap();
+    let b = InstructionTokenizer::train_with(TokenizerModel::Unigram, &corpus(), 150, 3).unwrap();
+    assert_eq!(a.inner().to_string(false).unwrap(), b.inner().to_string(false).unwrap());
+    assert_eq!((a.pad_id(), a.eos_id()), (0, 1));
+    let enc = a.encode("fly forward until you reach the second intersection", 64).unwrap();
+    assert!(enc.ids.len() > 9, "Unigram now keeps whole words: drop the BPE rationale");
+    assert_eq!("unigram".parse::<TokenizerModel>().unwrap(), TokenizerModel::Unigram);
+    let err = "wordpiece".parse::<TokenizerModel>().unwrap_err().to_string();
+    assert!(err.contains("tokenizer") && err.contains("wordpiece"), "{err}");
 }

@@ -4,6 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::Parser;
+use worldfly_model::text::TokenizerModel;
 use worldfly_model::transformer::Variant;
 use worldfly_trainer::pipeline::{self, PresetDefaults, RunConfig};
 
@@ -76,6 +77,10 @@ struct Args {
     /// Log (JSONL + progress bar) every N steps [preset: tiny 1, small 10, paper 50].
     #[arg(long)]
     log_every: Option<u64>,
+    /// Tokenizer model of stage (a): bpe, or unigram to reproduce models
+    /// trained before 16 Dec (the bundled worldfly-small).
+    #[arg(long, default_value = "bpe")]
+    tokenizer: String,
     /// VAE fitting steps [preset: tiny 30, small 250].
     #[arg(long)]
     vae_steps: Option<u64>,
@@ -125,6 +130,7 @@ fn main() -> anyhow::Result<()> {
         .init();
     let d = PresetDefaults::for_preset(&a.preset)?;
     let variant: Variant = a.variant.parse()?;
+    let tokenizer: TokenizerModel = a.tokenizer.parse()?;
     let rc = RunConfig {
         work_dir: a.work_dir.clone().unwrap_or_else(|| pipeline::default_work_dir(&a.out)),
         data: a.data,
@@ -143,6 +149,7 @@ fn main() -> anyhow::Result<()> {
         checkpoint_every: a.checkpoint_every.unwrap_or(d.checkpoint_every),
         keep_checkpoints: a.keep_checkpoints,
         log_every: a.log_every.unwrap_or(d.log_every),
+        tokenizer,
         vae_steps: a.vae_steps.unwrap_or(d.vae_steps),
         vae_batch_size: a.vae_batch_size.unwrap_or(d.vae_batch_size),
         vae_lr: a.vae_lr.unwrap_or(d.vae_lr),

@@ -25,7 +25,7 @@ use worldfly_model::checkpoint as mckpt;
 use worldfly_model::codec::{psnr, ssim, ConvVae, FrameCodec, CONV_VAE_PREFIX};
 use worldfly_model::config::{CodecConfig, WorldFlyConfig};
 use worldfly_model::flow::{decode_actions, euler_sample, flow_matching_loss, invalid_rate, FlowNoise, FlowTargets};
-use worldfly_model::text::{pad_batch, InstructionTokenizer, T5TextEncoder};
+use worldfly_model::text::{pad_batch, InstructionTokenizer, T5TextEncoder, TokenizerModel};
 use worldfly_model::transformer::{DualBranchTransformer, Variant};
 use worldfly_proto::action::Primitive;
 
@@ -48,6 +48,10 @@ pub struct PresetDefaults {
     pub warmup_steps: u64,
     pub checkpoint_every: u64,
     pub log_every: u64,
+    /// Tokenizer model of stage (a) (absent in runs before 16 Dec: Unigram
+    /// then, but `bpe` is what a missing field reads as).
+    #[serde(default)]
+    pub tokenizer: TokenizerModel,
     pub vae_steps: u64,
     pub vae_batch_size: usize,
     pub vae_lr: f64,
@@ -293,7 +297,7 @@ pub fn run(rc: &RunConfig, device: &Device) -> Result<RunSummary> {
         InstructionTokenizer::from_file(&tok_path)?
     } else {
         eprintln!("[a] training the tokenizer on {} instructions", train_ds.episodes.len());
-        let t = InstructionTokenizer::train(&train_ds.instructions(), cfg.text.vocab_size, rc.seed)?;
+        let t = InstructionTokenizer::train_with(rc.tokenizer, &train_ds.instructions(), cfg.text.vocab_size, rc.seed)?;
         t.save(&tok_path)?;
         t
     };

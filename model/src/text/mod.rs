@@ -17,7 +17,7 @@ use candle_core::{DType, Device};
 use candle_nn::VarBuilder;
 
 pub use t5::{FeedForwardProj, T5Config, T5TextEncoder};
-pub use tokenizer::{pad_batch, InstructionTokenizer, TokenizedInstruction};
+pub use tokenizer::{pad_batch, InstructionTokenizer, TokenizedInstruction, TokenizerModel};
 
 /// Errors of the text encoder and tokenizer, each naming the file or field at fault.
 #[derive(Debug, thiserror::Error)]

@@ -10,6 +10,7 @@ use std::path::{Path, PathBuf};
 
 use candle_core::{Device, Tensor};
 use tokenizers::models::bpe::{BpeTrainer, BPE};
+use tokenizers::models::unigram::{Unigram, UnigramTrainer};
 use tokenizers::models::TrainerWrapper;
 use tokenizers::normalizers::{replace::ReplacePattern, Replace, Sequence, Strip, NFKC};
 use tokenizers::pre_tokenizers::metaspace::{Metaspace, PrependScheme};
@@ -26,6 +27,40 @@ pub const PAD_TOKEN: &str = "<pad>";
 pub const EOS_TOKEN: &str = "</s>";
 /// Unknown piece; id 2 in a trained tokenizer, as in T5.
 pub const UNK_TOKEN: &str = "<unk>";
+
+/// Which `tokenizers` model [`InstructionTokenizer::train_with`] fits.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TokenizerModel {
+    /// Byte-pair merges by corpus frequency: the default (see
+    /// [`InstructionTokenizer::train`] for why).
+    #[default]
+    Bpe,
+    /// T5's Unigram model. Kept to reproduce models trained before 16 Dec
+    /// (the bundled `worldfly-small`); on a templated corpus it keeps almost
+    /// no whole words.
+    Unigram,
+}
+
+impl std::str::FromStr for TokenizerModel {
+    type Err = TextError;
+    fn from_str(s: &str) -> Result<Self, TextError> {
+        match s {
+            "bpe" => Ok(Self::Bpe),
+            "unigram" => Ok(Self::Unigram),
+            other => Err(TextError::InvalidArgument { field: "tokenizer", message: format!("unknown model {other:?}: expected bpe or unigram") }),
+        }
+    }
+}
+
+impl std::fmt::Display for TokenizerModel {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Self::Bpe => "bpe",
+            Self::Unigram => "unigram",
+        })
+    }
+}
 
 /// One tokenised instruction, EOS included.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -200,6 +235,16 @@ impl InstructionTokenizer {
     /// fixed by `seed`, and the same corpus and seed give the same
     /// `tokenizer.json` (tested).
     pub fn train(corpus: &[String], vocab_size: usize, seed: u64) -> Result<Self, TextError> {
+        Self::train_with(TokenizerModel::Bpe, corpus, vocab_size, seed)
+    }
+
+    /// [`InstructionTokenizer::train`] with the model chosen. For
+    /// [`TokenizerModel::Unigram`]: the same normaliser, Metaspace alone as
+    /// the pre-tokenizer (as before 16 Dec), and since the Unigram EM in
+    /// `tokenizers` iterates hash maps with random state, the trained pieces
+    /// are canonicalised (sorted by score, ties by piece), so the same corpus
+    /// and seed give the same `tokenizer.json` here too.
+    pub fn train_with(model: TokenizerModel, corpus: &[String], vocab_size: usize, seed: u64) -> Result<Self, TextError> {
         if corpus.iter().all(|s| s.trim().is_empty()) {
             return Err(TextError::EmptyInput { field: "corpus" });
         }
@@ -210,8 +255,10 @@ impl InstructionTokenizer {
             });
         }
         let train_err = |e: tokenizers::Error| TextError::Train(e.to_string());
-        let bpe = BPE::builder().unk_token(UNK_TOKEN.to_string()).build().map_err(train_err)?;
-        let mut tok = Tokenizer::new(bpe);
+        let mut tok = match model {
+            TokenizerModel::Bpe => Tokenizer::new(BPE::builder().unk_token(UNK_TOKEN.to_string()).build().map_err(train_err)?),
+            TokenizerModel::Unigram => Tokenizer::new(Unigram::default()),
+        };
         let collapse =
             Replace::new(ReplacePattern::Regex(" {2,}".into()), " ").map_err(train_err)?;
         tok.with_normalizer(Some(Sequence::new(vec![
@@ -220,10 +267,11 @@ impl InstructionTokenizer {
             Strip::new(true, true).into(),
         ])))
         .map_err(train_err)?;
-        tok.with_pre_tokenizer(Some(PreSequence::new(vec![
-            Metaspace::new('▁', PrependScheme::Always, true).into(),
-            Punctuation::default().into(),
-        ])));
+        let metaspace = Metaspace::new('▁', PrependScheme::Always, true);
+        match model {
+            TokenizerModel::Bpe => tok.with_pre_tokenizer(Some(PreSequence::new(vec![metaspace.into(), Punctuation::default().into()]))),
+            TokenizerModel::Unigram => tok.with_pre_tokenizer(Some(metaspace)),
+        };
         tok.with_decoder(Some(tokenizers::decoders::metaspace::Metaspace::new(
             '▁',
             PrependScheme::Always,
@@ -233,15 +281,26 @@ impl InstructionTokenizer {
             .iter()
             .map(|t| AddedToken::from(*t, true))
             .collect::<Vec<_>>();
-        let trainer = BpeTrainer::builder()
-            .show_progress(false)
-            .vocab_size(vocab_size)
-            .special_tokens(specials)
-            .build();
-        let mut trainer = TrainerWrapper::BpeTrainer(trainer);
+        let mut trainer = match model {
+            TokenizerModel::Bpe => TrainerWrapper::BpeTrainer(
+                BpeTrainer::builder().show_progress(false).vocab_size(vocab_size).special_tokens(specials).build(),
+            ),
+            TokenizerModel::Unigram => TrainerWrapper::UnigramTrainer(
+                UnigramTrainer::builder()
+                    .show_progress(false)
+                    .vocab_size(vocab_size as u32)
+                    .special_tokens(specials)
+                    .unk_token(Some(UNK_TOKEN.to_string()))
+                    .build()
+                    .map_err(|e| TextError::Train(e.to_string()))?,
+            ),
+        };
         let ordered = seeded_order(corpus, seed);
         tok.train(&mut trainer, ordered.into_iter())
             .map_err(train_err)?;
+        if model == TokenizerModel::Unigram {
+            canonicalise_unigram(&mut tok)?;
+        }
         let template = TemplateProcessing::builder()
             .try_single(format!("$A {EOS_TOKEN}"))
             .and_then(|b| b.try_pair(format!("$A {EOS_TOKEN} $B {EOS_TOKEN}")))
@@ -277,6 +336,29 @@ fn seeded_order(corpus: &[String], seed: u64) -> Vec<String> {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     lines.shuffle(&mut rng);
     lines
+}
+
+/// Rebuilds the trained Unigram model with specials first and the other pieces sorted
+/// by (score rounded to 1e-6, piece): removes the hash-order dependence of ties.
+fn canonicalise_unigram(tok: &mut Tokenizer) -> Result<(), TextError> {
+    let tokenizers::models::ModelWrapper::Unigram(model) = tok.get_model() else {
+        return Err(TextError::Train(
+            "trainer did not produce a Unigram model".into(),
+        ));
+    };
+    let specials = [PAD_TOKEN, EOS_TOKEN, UNK_TOKEN];
+    let mut pieces: Vec<(String, f64)> = model
+        .iter()
+        .filter(|(p, _)| !specials.contains(&p.as_str()))
+        .map(|(p, s)| (p.clone(), (s * 1e6).round() / 1e6))
+        .collect();
+    pieces.sort_by(|a, b| b.1.total_cmp(&a.1).then_with(|| a.0.cmp(&b.0)));
+    let mut vocab: Vec<(String, f64)> = specials.iter().map(|s| (s.to_string(), 0.0)).collect();
+    vocab.extend(pieces);
+    let rebuilt = Unigram::from(vocab, Some(2), model.byte_fallback())
+        .map_err(|e| TextError::Train(e.to_string()))?;
+    tok.with_model(rebuilt);
+    Ok(())
 }
 
 /// Pads a batch to its longest sequence with `pad_id`.

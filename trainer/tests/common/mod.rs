@@ -34,6 +34,7 @@ pub fn tiny_run(data: &Path, root: &Path, steps: u64) -> RunConfig {
         checkpoint_every: 5,
         keep_checkpoints: 2,
         log_every: 1,
+        tokenizer: Default::default(),
         vae_steps: d.vae_steps,
         vae_batch_size: d.vae_batch_size,
         vae_lr: d.vae_lr,
