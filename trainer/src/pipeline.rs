@@ -48,10 +48,6 @@ pub struct PresetDefaults {
     pub warmup_steps: u64,
     pub checkpoint_every: u64,
     pub log_every: u64,
-    /// Tokenizer model of stage (a) (absent in runs before 16 Dec: Unigram
-    /// then, but `bpe` is what a missing field reads as).
-    #[serde(default)]
-    pub tokenizer: TokenizerModel,
     pub vae_steps: u64,
     pub vae_batch_size: usize,
     pub vae_lr: f64,
@@ -91,6 +87,10 @@ pub struct RunConfig {
     pub checkpoint_every: u64,
     pub keep_checkpoints: usize,
     pub log_every: u64,
+    /// Tokenizer model of stage (a) (absent in runs before 16 Dec: Unigram
+    /// then, but `bpe` is what a missing field reads as).
+    #[serde(default)]
+    pub tokenizer: TokenizerModel,
     pub vae_steps: u64,
     pub vae_batch_size: usize,
     pub vae_lr: f64,
