@@ -23,7 +23,7 @@ use clap::{Parser, Subcommand};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use worldfly_model::flow::{flow_matching_loss, seeded_normal, ActionNormalizer, FlowNoise, FlowTargets};
-use worldfly_model::text::T5TextEncoder;
+use worldfly_model::text::{T5TextEncoder, TokenizedInstruction};
 use worldfly_model::transformer::DualBranchTransformer;
 use worldfly_model::{FrameInput, Instruction, PlanInput, Rgb8Image, Variant, WorldFly, WorldFlyConfig};
 use worldfly_proto::action::Primitive;
@@ -215,16 +215,24 @@ fn bench(preset: &str, variant: &str, iters: usize, batch: usize) -> Result<()> 
     WorldFly::write_untrained(&dir, cfg.clone(), 0)?;
     let model = WorldFly::load(&dir, &dev)?;
     let _ = std::fs::remove_dir_all(&dir);
-    // A training-corpus instruction of typical length (the corpus averages
-    // 35 words; a short one would under-state the text encoder and the text
-    // cross-attention).
-    let instruction = "Make a right turn at the crossing where you start onto Alder Street, and then head straight on for about 175 meters. After that, stop at the far end of Alder Street.";
+    // Instructions as long as the training corpus's under the trainer's BPE
+    // tokenizer (trainer/README.md, "Tokenizer"): 40 tokens on average, EOS
+    // included, and 65 for the longest of a batch of 16, which is what the
+    // trainer pads a batch to. Synthetic ids, since this model's tokenizer
+    // was fitted on a few sentences only and would split corpus words.
+    let tokens = |n: usize| {
+        let vocab = model.tokenizer().vocab_size() as u32;
+        let mut ids: Vec<u32> = (0..n - 1).map(|i| 3 + i as u32 % (vocab - 3)).collect();
+        ids.push(model.tokenizer().eos_id());
+        TokenizedInstruction { ids, truncated: false, original_len: n }
+    };
+    let (plan_tokens, batch_longest_tokens) = (40.min(cfg.max_instruction_tokens), 65.min(cfg.max_instruction_tokens));
     let (w, h) = (cfg.image_width, cfg.image_height);
     let frame = |s: u8| {
         FrameInput::Rgb8(Rgb8Image { width: w, height: h, data: (0..w * h * 3).map(|i| (i as u8).wrapping_mul(s)).collect() })
     };
     let request = |steps: usize, frames: bool| PlanInput {
-        instruction: Instruction::Text(instruction.into()),
+        instruction: Instruction::Tokens(tokens(plan_tokens)),
         frames: vec![frame(1), frame(3), frame(5)],
         denoising_steps: Some(steps),
         seed: 1,
@@ -233,8 +241,8 @@ fn bench(preset: &str, variant: &str, iters: usize, batch: usize) -> Result<()> 
 
     // One denoiser evaluation at batch 1 and at `batch`.
     let db = cfg.dual_branch();
-    let text = model.encode_instruction(instruction)?;
-    println!("instruction of the plan and step measurements: {} tokens", text.tokens);
+    let text = model.encode_tokens(&tokens(plan_tokens))?;
+    println!("instruction of the plan and step measurements: {plan_tokens} tokens; training batch padded to {batch_longest_tokens}");
     let history = model.encode_frames(&request(1, false).frames)?;
     let tm = model.transformer();
     for b in [1usize, batch] {
@@ -298,12 +306,8 @@ fn bench(preset: &str, variant: &str, iters: usize, batch: usize) -> Result<()> 
     let t5 = T5TextEncoder::new(&cfg.text, vb.pp("text"))?;
     let den = DualBranchTransformer::new(&db, vb.pp("transformer"))?;
     let mut opt = candle_nn::AdamW::new(vm.all_vars(), candle_nn::ParamsAdamW { lr: 1e-4, ..Default::default() })?;
-    // The trainer pads each batch to its longest instruction, which in a
-    // batch of 16 corpus instructions is nearly always the cap: so does this.
-    let tok = model.tokenizer().encode(instruction, cfg.max_instruction_tokens)?;
-    let long = model.tokenizer().encode(&format!("{instruction} {instruction} {instruction}"), cfg.max_instruction_tokens)?;
-    let mut batch_tok = vec![tok.clone(); batch];
-    batch_tok[0] = long;
+    let mut batch_tok = vec![tokens(plan_tokens); batch];
+    batch_tok[0] = tokens(batch_longest_tokens);
     let (ids, mask) = worldfly_model::text::pad_batch(&batch_tok, model.tokenizer().pad_id(), &dev)?;
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let (c, lh, lw) = (cfg.latent_channels, cfg.latent_height, cfg.latent_width);
