@@ -19,6 +19,8 @@
 
 use candle_core::{bail, CpuStorage, CustomOp1, DType, Layout, Result, Shape, Tensor};
 
+use crate::kernels::f32_data;
+
 /// Geometry of one im2col: square kernel `k`, stride `s`, zero padding `p`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Im2ColParams {
@@ -75,13 +77,6 @@ fn for_each_segment(p: Im2ColParams, c: usize, h: usize, w: usize, oh: usize, ow
     }
 }
 
-fn contiguous_f32<'a>(storage: &'a CpuStorage, layout: &Layout, what: &str) -> Result<&'a [f32]> {
-    let (start, end) = layout
-        .contiguous_offsets()
-        .ok_or_else(|| candle_core::Error::Msg(format!("{what}: input must be contiguous")))?;
-    Ok(&storage.as_slice::<f32>()?[start..end])
-}
-
 struct Im2Col(Im2ColParams);
 
 impl CustomOp1 for Im2Col {
@@ -90,7 +85,7 @@ impl CustomOp1 for Im2Col {
     }
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = contiguous_f32(storage, layout, self.name())?;
+        let x = f32_data(storage, layout, self.name())?;
         let (b, c, h, w) = layout.shape().dims4()?;
         let p = self.0;
         let (oh, ow) = (p.out_len(h)?, p.out_len(w)?);
@@ -133,7 +128,7 @@ impl CustomOp1 for Col2Im {
     }
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let g = contiguous_f32(storage, layout, self.name())?;
+        let g = f32_data(storage, layout, self.name())?;
         let Self { params: p, c, h, w } = *self;
         let (b, rows, cols) = layout.shape().dims3()?;
         let (oh, ow) = (p.out_len(h)?, p.out_len(w)?);
