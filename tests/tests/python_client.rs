@@ -26,3 +26,77 @@ async fn python_grpcio_client_calls_health_info_and_plan() {
     server.shutdown();
     server.wait().await.unwrap();
 }
+
+/// A dataset directory shaped like `sim-client datagen`'s: `easy.json` and
+/// `images/<id>/<k>.png`, three short episodes with different instructions.
+fn write_tiny_dataset(dir: &std::path::Path) {
+    let instructions = ["Fly forward to the red tower.", "Turn left at the crossing.", "Go up and stop near the park."];
+    let mut index = Vec::new();
+    for (e, instruction) in instructions.iter().enumerate() {
+        let id = format!("easy-{e:04}");
+        let folder = dir.join("images").join(&id);
+        std::fs::create_dir_all(&folder).unwrap();
+        let actions = [9, 2, 0];
+        for k in 0..actions.len() {
+            let img = image::RgbImage::from_fn(32, 32, |x, y| image::Rgb([(x * 8) as u8, (y * 8) as u8, (40 * (e + k)) as u8]));
+            img.save(folder.join(format!("{k:03}.png"))).unwrap();
+        }
+        index.push(serde_json::json!({
+            "id": id, "image_path": format!("images/{id}"), "gpt_instruction": instruction,
+            "action": actions, "index_list": (0..actions.len()).map(|k| k.to_string()).collect::<Vec<_>>(),
+        }));
+    }
+    std::fs::write(dir.join("easy.json"), serde_json::to_string(&index).unwrap()).unwrap();
+}
+
+/// `trainer/scripts/input_ablation.py` (the issue-5 diagnostic) runs against a
+/// real server: four conditions, accuracies in [0, 1], the true condition
+/// unchanged against itself, and a bad `--samples` refused by name.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn input_ablation_script_reports_every_condition() {
+    let model = tiny_model_dir();
+    let server = start_server(model.path(), |_| {}).await;
+    let work = tempfile::tempdir().unwrap();
+    let data = work.path().join("easy");
+    write_tiny_dataset(&data);
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/../trainer/scripts/input_ablation.py");
+    let json = work.path().join("ablation.json");
+    let run = |samples: &str| {
+        let (addr, data, json) = (server.grpc_addr.to_string(), data.clone(), json.clone());
+        let samples = samples.to_string();
+        tokio::task::spawn_blocking(move || {
+            Command::new("python3")
+                .args([script, "--addr", &addr, "--data"])
+                .arg(&data)
+                .args(["--samples", &samples, "--denoising-steps", "2", "--json"])
+                .arg(&json)
+                .output()
+        })
+    };
+    let output = run("6").await.unwrap().expect("python3 runs (install tests/python/requirements.txt)");
+    assert!(
+        output.status.success(),
+        "input_ablation.py failed:\nstdout: {}\nstderr: {}",
+        String::from_utf8_lossy(&output.stdout),
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    assert_eq!(report["samples"], 6);
+    let conditions = report["conditions"].as_object().unwrap();
+    let names: Vec<&str> = conditions.keys().map(String::as_str).collect();
+    for name in ["true", "other instruction", "other frames", "other both"] {
+        assert!(names.contains(&name), "condition {name} missing: {names:?}");
+        let c = &conditions[name];
+        for field in ["first_action_accuracy", "chunk_accuracy", "first_action_invalid", "first_action_changed_vs_true"] {
+            let v = c[field].as_f64().unwrap_or_else(|| panic!("{name}.{field} is not a number: {c}"));
+            assert!((0.0..=1.0).contains(&v), "{name}.{field} = {v}");
+        }
+    }
+    assert_eq!(conditions["true"]["first_action_changed_vs_true"], 0.0);
+
+    let bad = run("1").await.unwrap().unwrap();
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("--samples"), "{}", String::from_utf8_lossy(&bad.stderr));
+    server.shutdown();
+    server.wait().await.unwrap();
+}
