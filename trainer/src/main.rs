@@ -114,6 +114,13 @@ struct Args {
     /// beside it) and leaves a core for a second trainer.
     #[arg(long, env = "RAYON_NUM_THREADS", default_value_t = 1)]
     matmul_threads: usize,
+    /// With --resume: validate the newest checkpoint and write it as the
+    /// model directory --out, without training further (to evaluate a run
+    /// before it ends; the other flags must match the run's, as for
+    /// --resume). Only reads the work directory, so the run may go on beside
+    /// it. validation.json and trainer.json record the checkpoint's step.
+    #[arg(long)]
+    export_checkpoint: bool,
     /// Testing aid: stop abruptly after this many updates (no checkpoint, no
     /// model directory), as a kill -9 would.
     #[arg(long, hide = true)]
@@ -158,6 +165,7 @@ fn main() -> anyhow::Result<()> {
         val_samples: a.val_samples,
         val_denoise_steps: a.val_denoise_steps,
         holdout_fraction: a.holdout_fraction,
+        export_checkpoint: a.export_checkpoint,
         halt_after_step: a.halt_after_step,
         progress: !a.no_progress,
     };

@@ -102,6 +102,12 @@ pub struct RunConfig {
     pub val_denoise_steps: usize,
     /// Fraction of training episodes held out for the held-out flow loss.
     pub holdout_fraction: f64,
+    /// `--export-checkpoint`: with `resume`, write the newest checkpoint as
+    /// the model directory `out` (validated like a finished run) instead of
+    /// training on. The work directory is only read, so this is safe beside
+    /// a trainer that is still running in it.
+    #[serde(default)]
+    pub export_checkpoint: bool,
     /// Test hook simulating `kill -9`: stop right after this many updates,
     /// with no checkpoint and no model directory.
     pub halt_after_step: Option<u64>,
@@ -286,8 +292,21 @@ pub fn run(rc: &RunConfig, device: &Device) -> Result<RunSummary> {
         tracing::info!(out = %rc.out.display(), "model directory already complete: nothing to do");
         return Ok(RunSummary { step: rc.steps, halted: false, model_dir: Some(rc.out.clone()), first_loss: None, last_loss: None, samples_per_s: None, validation: None });
     }
+    if rc.export_checkpoint {
+        if !rc.resume {
+            return Err(TrainerError::config("export_checkpoint", "needs --resume: it exports the newest checkpoint of the work directory"));
+        }
+        // Before stages (a)-(c), which would otherwise be built for nothing.
+        let root = rc.work_dir.join("checkpoints");
+        if checkpoint::latest(&root)?.is_none() {
+            return Err(TrainerError::config("export_checkpoint", format!("no checkpoint in {} to export", root.display())));
+        }
+    }
     std::fs::create_dir_all(&rc.work_dir).map_err(|e| TrainerError::io(&rc.work_dir, e))?;
-    atomic::remove_stale_temporaries(&rc.work_dir)?;
+    if !rc.export_checkpoint {
+        // Not when exporting: a trainer may be writing a checkpoint right now.
+        atomic::remove_stale_temporaries(&rc.work_dir)?;
+    }
     let train_ds = Dataset::load(&rc.data)?;
     tracing::info!(episodes = train_ds.episodes.len(), frames = train_ds.total_frames, "training data");
 
@@ -367,13 +386,12 @@ pub fn run(rc: &RunConfig, device: &Device) -> Result<RunSummary> {
         "vae": vae_report,
         "sets": validation,
     });
-    let log_path = rc.work_dir.join("training_log.jsonl");
     atomic::write_dir(&rc.out, |tmp| {
         cfg.save(&tmp.join(mckpt::CONFIG_FILE))?;
         mckpt::save_varmaps(&tmp.join(mckpt::MODEL_WEIGHTS), &[&policy.varmap])?;
         std::fs::copy(&vae_file, tmp.join(mckpt::VAE_WEIGHTS)).map_err(|e| TrainerError::io(&vae_file, e))?;
         tokenizer.save(&tmp.join(mckpt::TOKENIZER_FILE))?;
-        std::fs::copy(&log_path, tmp.join("training_log.jsonl")).map_err(|e| TrainerError::io(&log_path, e))?;
+        report::write_log(&tmp.join("training_log.jsonl"), &log)?;
         report::plot_loss_curve(&tmp.join("loss_curve.png"), &log, &format!("WorldFly {} ({}), seed {}", rc.preset, rc.variant, rc.seed))?;
         atomic::write_json(&tmp.join("validation.json"), &validation)?;
         let mut record = rc.clone();
@@ -550,7 +568,24 @@ fn train_policy(
                 .map_err(|e| TrainerError::corrupt(dir, format!("unreadable optimizer.safetensors: {e}")))?;
             opt.load_state(&moments, state.optimizer_step)?;
             start = state.step;
+            if rc.export_checkpoint {
+                eprintln!("[d] exporting {} (step {start} of {})", dir.display(), rc.steps);
+                // Read, never truncate: the run may still be appending to it.
+                let log: Vec<LogEntry> = report::read_log(&log_path)?.into_iter().filter(|e| e.step <= start).collect();
+                let summary = RunSummary {
+                    step: start,
+                    halted: false,
+                    model_dir: None,
+                    first_loss: log.first().map(|e| e.loss),
+                    last_loss: log.last().map(|e| e.loss),
+                    samples_per_s: log.last().map(|e| e.samples_per_s),
+                    validation: None,
+                };
+                return Ok((Some((policy, log)), summary));
+            }
             eprintln!("[d] resuming from {} (step {start} of {})", dir.display(), rc.steps);
+        } else if rc.export_checkpoint {
+            return Err(TrainerError::config("export_checkpoint", format!("no checkpoint in {} to export", ckpt_root.display())));
         } else {
             eprintln!("[d] --resume: no checkpoint yet, starting from step 0");
         }

@@ -47,13 +47,18 @@ pub fn read_log(path: &Path) -> Result<Vec<LogEntry>> {
 /// log continues exactly where the checkpoint is).
 pub fn truncate_log(path: &Path, step: u64) -> Result<Vec<LogEntry>> {
     let kept: Vec<LogEntry> = read_log(path)?.into_iter().filter(|e| e.step <= step).collect();
+    write_log(path, &kept)?;
+    Ok(kept)
+}
+
+/// Writes `entries` as a JSONL log (atomically), replacing any file at `path`.
+pub fn write_log(path: &Path, entries: &[LogEntry]) -> Result<()> {
     let mut bytes = Vec::new();
-    for e in &kept {
+    for e in entries {
         serde_json::to_writer(&mut bytes, e).map_err(|source| TrainerError::Json { path: path.to_path_buf(), source })?;
         bytes.push(b'\n');
     }
-    atomic::write_file(path, &bytes)?;
-    Ok(kept)
+    atomic::write_file(path, &bytes)
 }
 
 /// Appends one entry and flushes it to disk.

@@ -154,3 +154,51 @@ fn action_only_variant_trains_from_the_same_command() {
     let cfg: serde_json::Value = serde_json::from_slice(&std::fs::read(rc.out.join("config.json")).expect("cfg")).expect("json");
     assert_eq!(cfg["variant"], "action-only");
 }
+
+#[test]
+fn export_checkpoint_writes_a_model_dir_and_leaves_the_run_untouched() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let data = tmp.path().join("data");
+    common::make_dataset(&data, 3, 5);
+    let mut rc = common::tiny_run(&data, tmp.path(), 12);
+    rc.vae_steps = 2;
+    rc.export_checkpoint = true;
+    rc.resume = true;
+    // Nothing to export yet: refused by name, before any stage is built.
+    let err = pipeline::run(&rc, &Device::Cpu).expect_err("no checkpoint yet");
+    assert!(matches!(err, TrainerError::Config { field: "export_checkpoint", .. }), "{err}");
+    assert!(!rc.work_dir.join("tokenizer.json").exists(), "stages built for a refused export");
+
+    // A run killed after 8 updates (checkpoints at 5, and the log up to 8).
+    let mut train = rc.clone();
+    train.export_checkpoint = false;
+    train.resume = false;
+    train.halt_after_step = Some(8);
+    pipeline::run(&train, &Device::Cpu).expect("halted run");
+    let log_path = rc.work_dir.join("training_log.jsonl");
+    let log_before = std::fs::read(&log_path).expect("log");
+
+    // Without --resume the flag is refused.
+    let mut no_resume = rc.clone();
+    no_resume.resume = false;
+    assert!(matches!(pipeline::run(&no_resume, &Device::Cpu), Err(TrainerError::Config { field: "export_checkpoint", .. })));
+
+    let exported = pipeline::run(&rc, &Device::Cpu).expect("export");
+    assert_eq!(exported.step, 5);
+    let out = exported.model_dir.expect("model dir");
+    let v = exported.validation.expect("validation");
+    assert_eq!(v["steps"], 5);
+    assert_eq!(read_log(&out.join("training_log.jsonl")).expect("log").iter().map(|e| e.step).max(), Some(5));
+    // The exported weights are the checkpoint's, and the server's loader plans with them.
+    let a = std::fs::read(out.join("model.safetensors")).expect("weights");
+    let b = std::fs::read(rc.work_dir.join("checkpoints/step-00000005/model.safetensors")).expect("checkpoint");
+    assert_eq!(a, b, "exported weights differ from the checkpoint's");
+    WorldFly::load(&out, &Device::Cpu).expect("WorldFly::load of the exported directory");
+    // The run's own files are untouched, and it resumes and finishes as before.
+    assert_eq!(std::fs::read(&log_path).expect("log"), log_before);
+    let mut resume = train.clone();
+    resume.halt_after_step = None;
+    resume.resume = true;
+    resume.out = tmp.path().join("final");
+    assert_eq!(pipeline::run(&resume, &Device::Cpu).expect("resumed run").step, 12);
+}

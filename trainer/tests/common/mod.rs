@@ -43,6 +43,7 @@ pub fn tiny_run(data: &Path, root: &Path, steps: u64) -> RunConfig {
         val_samples: 8,
         val_denoise_steps: 4,
         holdout_fraction: 0.2,
+        export_checkpoint: false,
         halt_after_step: None,
         progress: false,
     }
