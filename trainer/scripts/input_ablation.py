@@ -37,7 +37,7 @@ import tempfile
 import grpc
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "tests", "python"))
-from client import generate_stubs  # noqa: E402  (the stubs generated from the .proto)
+from client import generate_stubs, png_size  # noqa: E402  (stubs from the .proto; PNG header check)
 
 HISTORY = 3
 CHUNK = 4
@@ -65,8 +65,7 @@ def frames_of(pb, data_dir, ep, t):
         path = os.path.join(data_dir, ep["image_path"], f"{int(name):03}.png")
         with open(path, "rb") as f:
             data = f.read()
-        # PNG IHDR: width and height are the big-endian u32s at bytes 16..24.
-        w, h = int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+        w, h = png_size(data)
         out.append(pb.Frame(width=w, height=h, encoding=pb.FRAME_ENCODING_PNG, data=data))
     return out
 
