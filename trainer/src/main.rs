@@ -121,6 +121,11 @@ struct Args {
     /// it. validation.json and trainer.json record the checkpoint's step.
     #[arg(long)]
     export_checkpoint: bool,
+    /// Weight lambda of the action loss in L = L_W + lambda L_A [default:
+    /// the preset's, 1 as in the paper]. Only WorldFly and no-coupling have
+    /// an L_W; for action-only it just scales the loss.
+    #[arg(long)]
+    lambda_action: Option<f64>,
     /// Testing aid: stop abruptly after this many updates (no checkpoint, no
     /// model directory), as a kill -9 would.
     #[arg(long, hide = true)]
@@ -166,6 +171,7 @@ fn main() -> anyhow::Result<()> {
         val_denoise_steps: a.val_denoise_steps,
         holdout_fraction: a.holdout_fraction,
         export_checkpoint: a.export_checkpoint,
+        lambda_action: a.lambda_action,
         halt_after_step: a.halt_after_step,
         progress: !a.no_progress,
     };

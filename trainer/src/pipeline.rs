@@ -108,6 +108,12 @@ pub struct RunConfig {
     /// a trainer that is still running in it.
     #[serde(default)]
     pub export_checkpoint: bool,
+    /// `--lambda-action`: the weight lambda of the action loss in
+    /// `L = L_W + lambda L_A` (None: the preset's, 1 as in the paper). It
+    /// sets how much of the shared text encoder's gradient comes from the
+    /// action branch; recorded in config.json and in every checkpoint.
+    #[serde(default)]
+    pub lambda_action: Option<f64>,
     /// Test hook simulating `kill -9`: stop right after this many updates,
     /// with no checkpoint and no model directory.
     pub halt_after_step: Option<u64>,
@@ -139,6 +145,13 @@ pub struct TrainState {
     /// re-fitted VAE makes the checkpoint's policy meaningless.
     #[serde(default)]
     pub vae_sha256: String,
+    /// Action-loss weight of the run (checkpoints before 16 Dec: 1).
+    #[serde(default = "default_lambda_action")]
+    pub lambda_action: f64,
+}
+
+fn default_lambda_action() -> f64 {
+    1.0
 }
 
 /// What a finished (or halted) run reports.
@@ -281,7 +294,11 @@ pub fn model_config(preset: &str, variant: Variant) -> Result<WorldFlyConfig> {
 
 /// Runs every stage. See the module docs.
 pub fn run(rc: &RunConfig, device: &Device) -> Result<RunSummary> {
-    let cfg = model_config(&rc.preset, rc.variant)?;
+    let mut cfg = model_config(&rc.preset, rc.variant)?;
+    if let Some(lambda) = rc.lambda_action {
+        cfg.lambda_action = lambda;
+        cfg.validate()?;
+    }
     let CodecConfig::ConvVae(vae_cfg) = cfg.codec.clone() else {
         return Err(TrainerError::config(
             "preset",
@@ -563,6 +580,7 @@ fn train_policy(
             expect("variant", state.variant == rc.variant && state.preset == rc.preset, format!("--preset {} --variant {}", state.preset, state.variant))?;
             expect("data", state.dataset_fingerprint == train.ds.fingerprint, "another dataset".into())?;
             expect("vae", state.vae_sha256 == vae_sha, format!("another VAE (sha256 {})", state.vae_sha256))?;
+            expect("lambda_action", state.lambda_action == cfg.lambda_action, format!("--lambda-action {}", state.lambda_action))?;
             load_into_varmap(&policy.varmap, &dir.join("model.safetensors"), device)?;
             let moments = candle_core::safetensors::load(dir.join("optimizer.safetensors"), device)
                 .map_err(|e| TrainerError::corrupt(dir, format!("unreadable optimizer.safetensors: {e}")))?;
@@ -617,6 +635,7 @@ fn train_policy(
             data_cursor: sampler.cursor(step),
             dataset_fingerprint: train.ds.fingerprint.clone(),
             vae_sha256: vae_sha.to_string(),
+            lambda_action: cfg.lambda_action,
         };
         checkpoint::write(&ckpt_root, step, rc.keep_checkpoints, |d| {
             mckpt::save_varmaps(&d.join("model.safetensors"), &[&policy.varmap])?;

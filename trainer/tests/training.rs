@@ -141,6 +141,45 @@ fn truncated_checkpoint_is_refused_with_a_clear_error() {
 }
 
 #[test]
+fn lambda_action_weights_the_loss_and_is_checked_on_resume() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let data = tmp.path().join("data");
+    common::make_dataset(&data, 3, 5);
+
+    // A bad weight is refused, naming the field, before any stage runs.
+    let mut bad = common::tiny_run(&data, &tmp.path().join("bad"), 4);
+    bad.lambda_action = Some(-1.0);
+    let err = pipeline::run(&bad, &Device::Cpu).expect_err("a negative lambda must be refused");
+    assert!(err.to_string().contains("lambda_action"), "{err}");
+    assert!(!bad.work_dir.exists(), "nothing is built for a refused run");
+
+    let mut rc = common::tiny_run(&data, tmp.path(), 8);
+    rc.vae_steps = 2;
+    rc.lambda_action = Some(3.0);
+    rc.halt_after_step = Some(6);
+    pipeline::run(&rc, &Device::Cpu).expect("halted run");
+    // The logged total is L_W + 3 L_A.
+    for e in read_log(&rc.work_dir.join("training_log.jsonl")).expect("log") {
+        let world = e.loss_world.expect("worldfly logs L_W");
+        let expect = world + 3.0 * e.loss_action;
+        assert!((e.loss - expect).abs() <= 1e-4 * expect.abs().max(1.0), "step {}: {} vs {expect}", e.step, e.loss);
+    }
+
+    // Resuming with the preset's weight would change the objective mid-run.
+    rc.halt_after_step = None;
+    rc.resume = true;
+    let mut other = rc.clone();
+    other.lambda_action = None;
+    let err = pipeline::run(&other, &Device::Cpu).expect_err("another lambda must be refused on resume");
+    assert!(matches!(err, TrainerError::Config { .. }) && err.to_string().contains("--lambda-action 3"), "{err}");
+
+    let done = pipeline::run(&rc, &Device::Cpu).expect("resumed run");
+    assert_eq!(done.step, 8);
+    let cfg: serde_json::Value = serde_json::from_slice(&std::fs::read(rc.out.join("config.json")).expect("cfg")).expect("json");
+    assert_eq!(cfg["lambda_action"], 3.0);
+}
+
+#[test]
 fn action_only_variant_trains_from_the_same_command() {
     let tmp = tempfile::tempdir().expect("tempdir");
     let data = tmp.path().join("data");

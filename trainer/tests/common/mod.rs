@@ -44,6 +44,7 @@ pub fn tiny_run(data: &Path, root: &Path, steps: u64) -> RunConfig {
         val_denoise_steps: 4,
         holdout_fraction: 0.2,
         export_checkpoint: false,
+        lambda_action: None,
         halt_after_step: None,
         progress: false,
     }
