@@ -11,6 +11,10 @@
 //!   collision is a failure by our convention (the paper's simulator ignored them).
 //! - OSR = [min_i |p_i - g| < r]
 //! - SPL = S * L / max(L, P) (habitat's clamped form, so it never exceeds 1)
+//! - goal progress = |p_0 - g| - |p_T - g| (metres gained towards the goal;
+//!   negative when the episode ends farther away than it started). Not in the
+//!   paper: with SR near 0, NE alone cannot tell a policy that heads the right
+//!   way and stops short from one that flies off, and this can.
 //!
 //! Each per-episode unit is a pure function, so it can be tested against a
 //! hand-computed case; [`Summary`] aggregates recorded episodes.
@@ -71,6 +75,15 @@ pub fn success(positions: &[[f64; 3]], goal: [f64; 3], ended_by: EndedBy, radius
 /// OSR's per-episode term: some visited position was strictly inside the radius.
 pub fn oracle_success(positions: &[[f64; 3]], goal: [f64; 3], radius: f64) -> bool {
     positions.iter().any(|p| distance(*p, goal) < radius)
+}
+
+/// Goal progress: how much closer to the goal the final position is than the
+/// start (metres, negative when farther). 0 for an empty trajectory.
+pub fn goal_progress(positions: &[[f64; 3]], goal: [f64; 3]) -> f64 {
+    match (positions.first(), positions.last()) {
+        (Some(start), Some(end)) => distance(*start, goal) - distance(*end, goal),
+        _ => 0.0,
+    }
 }
 
 /// P: sum of the distances between consecutive visited positions (turns add nothing).
@@ -327,6 +340,15 @@ pub struct Summary {
     pub collision_rate: f64,
     pub mean_steps: f64,
     pub mean_path_length: f64,
+    /// Mean [`goal_progress`] in metres (computed from the records'
+    /// positions, so older `episodes.jsonl` files give it too; summaries
+    /// written before the field existed read as 0).
+    #[serde(default)]
+    pub goal_progress: f64,
+    /// Fraction of episodes whose final position is strictly closer to the
+    /// goal than their start.
+    #[serde(default)]
+    pub closer_rate: f64,
     /// Mean nDTW over the episodes that carry one.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub ndtw: Option<f64>,
@@ -366,6 +388,8 @@ impl Summary {
             collision_rate: rate(|r| r.ended_by == EndedBy::Collision),
             mean_steps: mean(records.iter().map(|r| r.steps as f64)),
             mean_path_length: mean(records.iter().map(|r| r.path_length)),
+            goal_progress: mean(records.iter().map(|r| goal_progress(&r.positions, r.goal))),
+            closer_rate: rate(|r| goal_progress(&r.positions, r.goal) > 0.0),
             ndtw: {
                 let v: Vec<f64> = records.iter().filter_map(|r| r.ndtw).collect();
                 (!v.is_empty()).then(|| mean(v.into_iter()))
@@ -410,6 +434,11 @@ impl Summary {
         s.push_str(&format!(
             "ended by: stop {}, invalid_action {}, collision {}, max_steps {}\n",
             self.ended_by.stop, self.ended_by.invalid_action, self.ended_by.collision, self.ended_by.max_steps
+        ));
+        s.push_str(&format!(
+            "goal progress {:+.1} m (start distance minus NE); {:.1} % of episodes end closer to the goal than they started\n",
+            self.goal_progress,
+            100.0 * self.closer_rate
         ));
         if let Some(n) = self.ndtw {
             s.push_str(&format!("nDTW (%) {:.1}\n", 100.0 * n));
@@ -568,7 +597,42 @@ mod tests {
         assert_eq!(s.by_length.medium.sr, 1.0);
         assert_eq!(s.by_length.long.episodes, 2);
         assert_eq!(s.by_length.long.sr, 0.0);
+        // Every start is 30 m from the goal: the successes gain 30 m, the failures end 30 m away (0).
+        assert!((s.goal_progress - 15.0).abs() < 1e-12);
+        assert!((s.closer_rate - 0.5).abs() < 1e-12);
         assert!(s.table().contains("SR (%)"));
+        assert!(s.table().contains("goal progress +15.0 m"), "{}", s.table());
+    }
+
+    #[test]
+    fn goal_progress_is_signed() {
+        // 30 m from the goal at the start; 5 m after flying towards it, 50 m after flying away.
+        let towards = [[10.0, 0.0, 40.0], [10.0, 0.0, 15.0]];
+        let away = [[10.0, 0.0, 40.0], [10.0, 0.0, 60.0]];
+        assert!((goal_progress(&towards, G) - 25.0).abs() < 1e-12);
+        assert!((goal_progress(&away, G) + 20.0).abs() < 1e-12);
+        assert_eq!(goal_progress(&towards[..1], G), 0.0, "staying put gains nothing");
+        assert_eq!(goal_progress(&[], G), 0.0);
+        let records = [
+            EpisodeRecord::score("a", towards.to_vec(), G, 30.0, EndedBy::Stop, 2, 12.0),
+            EpisodeRecord::score("b", away.to_vec(), G, 30.0, EndedBy::Collision, 2, 12.0),
+            EpisodeRecord::score("c", towards[..1].to_vec(), G, 30.0, EndedBy::Stop, 1, 12.0),
+        ];
+        let s = Summary::from_records("easy", "p", 12.0, &records);
+        assert!((s.goal_progress - 5.0 / 3.0).abs() < 1e-12);
+        assert!((s.closer_rate - 1.0 / 3.0).abs() < 1e-12, "staying put is not closer");
+    }
+
+    #[test]
+    fn summaries_written_before_goal_progress_still_read() {
+        let s = Summary::from_records("easy", "p", 12.0, &[rec("e0", 30.0, true, EndedBy::Stop)]);
+        let mut v = serde_json::to_value(&s).unwrap();
+        let obj = v.as_object_mut().unwrap();
+        obj.remove("goal_progress");
+        obj.remove("closer_rate");
+        let old: Summary = serde_json::from_value(v).unwrap();
+        assert_eq!(old.goal_progress, 0.0);
+        assert_eq!(old.closer_rate, 0.0);
     }
 
     #[test]

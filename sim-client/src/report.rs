@@ -12,8 +12,9 @@
 //!   episodes by expert route length ([`crate::metrics::length_thirds`], the
 //!   paper's path-length analysis);
 //! - `report.md`: the summary table (NE m, SR / OSR / SPL %, collision rate,
-//!   mean steps, ended-by counts), the short / medium / long breakdown, the
-//!   chart, and one row per episode linking its map (and its FPV frames when
+//!   mean steps, ended-by counts, goal progress), the short / medium / long
+//!   breakdown, the chart, and one row per episode (with its goal progress)
+//!   linking its map (and its FPV frames when
 //!   `--save-frames` wrote them into `DIR/frames/`, see [`crate::frames_out`]).
 //!
 //! Everything is drawn from the run's files plus the episodes and maps of the
@@ -30,7 +31,7 @@ use plotters::style::text_anchor::{HPos, Pos, VPos};
 use crate::city::CityMap;
 use crate::episodes::Episode;
 use crate::eval::{read_records, EvalError};
-use crate::metrics::{length_thirds, EndedBy, EpisodeRecord, GroupMetrics, Summary};
+use crate::metrics::{goal_progress, length_thirds, EndedBy, EpisodeRecord, GroupMetrics, Summary};
 
 /// Sub-folder of the report holding one map per episode.
 pub const MAPS_DIR: &str = "maps";
@@ -372,7 +373,7 @@ fn markdown(summary: &Summary, records: &[EpisodeRecord], frames: &dyn Fn(&Episo
     s.push_str("## Episodes\n\nMaps: grey buildings, the expert path wide in light blue, the agent's path coloured by outcome ");
     s.push_str("(green success, red collision, orange stopped short, purple invalid action, brown step cap), ");
     s.push_str("black dot the start, green circle the success radius around the goal.\n\n");
-    s.push_str("| episode | outcome | ended by | NE (m) | steps | SPL | L (m) | P (m) | map | frames |\n|---|---|---|---:|---:|---:|---:|---:|---|---|\n");
+    s.push_str("| episode | outcome | ended by | NE (m) | progress (m) | steps | SPL | L (m) | P (m) | map | frames |\n|---|---|---|---:|---:|---:|---:|---:|---:|---|---|\n");
     let mut sorted: Vec<&EpisodeRecord> = records.iter().collect();
     sorted.sort_by(|a, b| a.id.cmp(&b.id));
     for r in sorted {
@@ -380,11 +381,12 @@ fn markdown(summary: &Summary, records: &[EpisodeRecord], frames: &dyn Fn(&Episo
         let links = frames(r);
         let _ = writeln!(
             s,
-            "| {} | {} | {} | {:.1} | {} | {:.2} | {:.1} | {:.1} | [map]({MAPS_DIR}/{stem}.png) | {} |",
+            "| {} | {} | {} | {:.1} | {:+.1} | {} | {:.2} | {:.1} | {:.1} | [map]({MAPS_DIR}/{stem}.png) | {} |",
             r.id,
             outcome(r).0,
             r.ended_by.name(),
             r.ne,
+            goal_progress(&r.positions, r.goal) + 0.0,
             r.steps,
             r.spl,
             r.expert_length,

@@ -10,7 +10,8 @@
 //! * [`atomic`]: crash-safe file and directory writes.
 //! * [`report`]: JSONL log and loss-curve PNG.
 //! * [`synthetic`]: a synthetic dataset in the datagen layout (tests, benchmarks).
-//! * [`pipeline`]: the stages, the training loop, validation, the model directory.
+//! * [`pipeline`]: the stages, the training loop, the model directory.
+//! * [`validation`]: the validation report (`validation.json`).
 
 pub mod atomic;
 pub mod cache;
@@ -22,5 +23,6 @@ pub mod optim;
 pub mod pipeline;
 pub mod report;
 pub mod synthetic;
+pub mod validation;
 
 pub use error::{Result, TrainerError};

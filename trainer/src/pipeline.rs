@@ -24,7 +24,7 @@ use serde::{Deserialize, Serialize};
 use worldfly_model::checkpoint as mckpt;
 use worldfly_model::codec::{psnr, ssim, ConvVae, FrameCodec, CONV_VAE_PREFIX};
 use worldfly_model::config::{CodecConfig, WorldFlyConfig};
-use worldfly_model::flow::{decode_actions, euler_sample, flow_matching_loss, invalid_rate, FlowNoise, FlowTargets};
+use worldfly_model::flow::{flow_matching_loss, FlowNoise, FlowTargets};
 use worldfly_model::text::{pad_batch, InstructionTokenizer, T5TextEncoder, TokenizerModel};
 use worldfly_model::transformer::{DualBranchTransformer, Variant};
 use worldfly_proto::action::Primitive;
@@ -38,6 +38,7 @@ use crate::error::{Result, TrainerError};
 use crate::init::seeded_var_builder;
 use crate::optim::{clip_grad_norm, AdamW, AdamWConfig, LrSchedule};
 use crate::report::{self, LogEntry};
+use crate::validation;
 
 /// Per-preset defaults of the trainer (what `--preset` sets when a flag is not given).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -240,22 +241,22 @@ fn tokenize(ds: &Dataset, tok: &InstructionTokenizer, max_tokens: usize) -> Resu
 }
 
 /// A dataset ready for training or evaluation.
-struct Prepared {
-    ds: Dataset,
-    latents: LatentStore,
-    tokens: Vec<worldfly_model::text::TokenizedInstruction>,
+pub(crate) struct Prepared {
+    pub(crate) ds: Dataset,
+    pub(crate) latents: LatentStore,
+    pub(crate) tokens: Vec<worldfly_model::text::TokenizedInstruction>,
 }
 
 /// One batch on the device.
-struct Batch {
-    ids: Tensor,
-    mask: Tensor,
-    targets: FlowTargets,
-    chunks: Vec<Vec<Primitive>>,
-    future_frames: Vec<Vec<usize>>,
+pub(crate) struct Batch {
+    pub(crate) ids: Tensor,
+    pub(crate) mask: Tensor,
+    pub(crate) targets: FlowTargets,
+    pub(crate) chunks: Vec<Vec<Primitive>>,
+    pub(crate) future_frames: Vec<Vec<usize>>,
 }
 
-fn make_batch(p: &Prepared, samples: &[SampleRef], cfg: &WorldFlyConfig, tok: &InstructionTokenizer, device: &Device) -> Result<Batch> {
+pub(crate) fn make_batch(p: &Prepared, samples: &[SampleRef], cfg: &WorldFlyConfig, tok: &InstructionTokenizer, device: &Device) -> Result<Batch> {
     let mut hist = Vec::with_capacity(samples.len());
     let mut fut = Vec::with_capacity(samples.len());
     let mut chunks = Vec::with_capacity(samples.len());
@@ -281,7 +282,7 @@ struct StepLoss {
     action: f64,
 }
 
-fn scalar(t: &Tensor) -> Result<f64> {
+pub(crate) fn scalar(t: &Tensor) -> Result<f64> {
     Ok(f64::from(t.to_dtype(DType::F32)?.to_scalar::<f32>()?))
 }
 
@@ -392,7 +393,7 @@ pub fn run(rc: &RunConfig, device: &Device) -> Result<RunSummary> {
     }
     for (name, p, samples) in sets {
         let picked = pick(&samples, rc.val_samples, rc.seed);
-        let v = validate(&policy, &cfg, &tokenizer, &vae, p, &picked, rc, device)?;
+        let v = validation::validate(&policy, &cfg, &tokenizer, &vae, p, &picked, rc, device)?;
         validation.insert(name, v);
     }
     let validation = serde_json::json!({
@@ -703,80 +704,4 @@ fn train_policy(
     eprintln!("[d] trained {} steps: loss {:?} -> {:?}", rc.steps, first_loss, last_loss);
     let summary = RunSummary { step: rc.steps, halted: false, model_dir: None, first_loss, last_loss, samples_per_s: last_rate, validation: None };
     Ok((Some((policy, log)), summary))
-}
-
-/// Held-out flow loss (fixed noise), action accuracy of sampled plans, the
-/// invalid-decode rate, and PSNR/SSIM of decoded imagined frames against the
-/// true future frames at the model resolution.
-#[allow(clippy::too_many_arguments)]
-fn validate(
-    policy: &Policy,
-    cfg: &WorldFlyConfig,
-    tok: &InstructionTokenizer,
-    vae: &ConvVae,
-    p: &Prepared,
-    samples: &[SampleRef],
-    rc: &RunConfig,
-    device: &Device,
-) -> Result<serde_json::Value> {
-    let (h, w) = (cfg.image_height, cfg.image_width);
-    let mut loss_sum = 0.0;
-    let mut batches = 0usize;
-    let (mut first_ok, mut chunk_ok, mut chunk_n, mut n) = (0usize, 0usize, 0usize, 0usize);
-    let (mut psnr_sum, mut ssim_sum, mut frames_n) = (0f64, 0f64, 0usize);
-    let mut invalid = 0f64;
-    for (bi, chunk) in samples.chunks(16).enumerate() {
-        let batch = make_batch(p, chunk, cfg, tok, device)?;
-        let text_out = policy.text.forward(&batch.ids, &batch.mask)?;
-        let text_ctx = policy.denoiser.prepare_text(&text_out, &batch.mask)?;
-        let mut rng = rng_for(rc.seed, Stream::Validation, 1 + bi as u64);
-        let noise = FlowNoise::sample(&batch.targets, &mut rng)?;
-        let loss = flow_matching_loss(&policy.denoiser, &text_ctx, &batch.targets, &noise, cfg.lambda_action)?;
-        loss_sum += scalar(&loss.total)?;
-        batches += 1;
-        let hist = policy.denoiser.prepare_history(&batch.targets.history)?;
-        let world_noise = batch.targets.future.as_ref().map(|f| worldfly_model::flow::seeded_normal(&mut rng, f.dims(), device)).transpose()?;
-        let action_noise = worldfly_model::flow::seeded_normal(&mut rng, batch.targets.actions.dims(), device)?;
-        let sample = euler_sample(&policy.denoiser, &hist, &text_ctx, world_noise, action_noise, rc.val_denoise_steps.max(1))?;
-        let plans = decode_actions(&sample.actions, &cfg.action_normalizer)?;
-        invalid += invalid_rate(&plans) * plans.len() as f64;
-        for (plan, truth) in plans.iter().zip(&batch.chunks) {
-            n += 1;
-            if plan.first().map(|a| a.decoded.primitive) == truth.first().copied() {
-                first_ok += 1;
-            }
-            for (a, t) in plan.iter().zip(truth) {
-                chunk_n += 1;
-                if a.decoded.primitive == *t {
-                    chunk_ok += 1;
-                }
-            }
-        }
-        if let Some(future) = &sample.future {
-            let (b, k, c, lh, lw) = future.dims5()?;
-            let decoded = vae.decode(&future.reshape((b * k, c, lh, lw))?)?;
-            let mut bytes = Vec::with_capacity(b * k * h * w * 3);
-            for row in &batch.future_frames {
-                for &f in row {
-                    let path = p.ds.frame_path(f).ok_or_else(|| TrainerError::dataset(&p.ds.root, format!("no frame {f}")))?;
-                    bytes.extend(load_frame(path, h, w)?);
-                }
-            }
-            let truth = rgb8_to_tensor(&bytes, b * k, h, w, device)?;
-            psnr_sum += f64::from(psnr(&decoded, &truth)?) * (b * k) as f64;
-            ssim_sum += f64::from(ssim(&decoded, &truth)?) * (b * k) as f64;
-            frames_n += b * k;
-        }
-    }
-    let ratio = |a: usize, b: usize| if b == 0 { serde_json::Value::Null } else { serde_json::json!(a as f64 / b as f64) };
-    Ok(serde_json::json!({
-        "samples": n,
-        "flow_loss": if batches > 0 { serde_json::json!(loss_sum / batches as f64) } else { serde_json::Value::Null },
-        "action_accuracy_first": ratio(first_ok, n),
-        "action_accuracy_chunk": ratio(chunk_ok, chunk_n),
-        "invalid_decode_rate": if n > 0 { serde_json::json!(invalid / n as f64) } else { serde_json::Value::Null },
-        "imagined_psnr_db": if frames_n > 0 { serde_json::json!(psnr_sum / frames_n as f64) } else { serde_json::Value::Null },
-        "imagined_ssim": if frames_n > 0 { serde_json::json!(ssim_sum / frames_n as f64) } else { serde_json::Value::Null },
-        "imagined_frames": frames_n,
-    }))
 }

@@ -34,6 +34,14 @@ fn short_run_lowers_the_loss_and_writes_a_complete_model_dir() {
     let easy = &v["sets"]["test-easy"];
     assert!(easy["flow_loss"].as_f64().is_some_and(f64::is_finite), "{v}");
     assert!(easy["action_accuracy_first"].as_f64().is_some(), "{v}");
+    // The per-primitive table accounts for every sample exactly once.
+    let by_expert = easy["first_action_by_expert"].as_object().expect("first_action_by_expert");
+    let tallied: u64 = by_expert.values().map(|row| row["samples"].as_u64().expect("samples")).sum();
+    assert_eq!(tallied, easy["samples"].as_u64().expect("samples"), "{v}");
+    for row in by_expert.values() {
+        let decoded: u64 = row["decoded"].as_object().expect("decoded").values().map(|c| c.as_u64().expect("count")).sum();
+        assert_eq!(decoded, row["samples"].as_u64().unwrap(), "{row}");
+    }
     assert!(easy["imagined_psnr_db"].as_f64().is_some_and(|p| p > 0.0), "{v}");
     assert!(v["sets"]["train-holdout"]["flow_loss"].as_f64().is_some(), "{v}");
     assert!(v["vae"]["reconstruction_psnr_db"].as_f64().is_some(), "{v}");
