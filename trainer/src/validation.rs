@@ -111,10 +111,10 @@ pub(crate) fn validate(
         invalid += invalid_rate(&plans) * plans.len() as f64;
         for (plan, truth) in plans.iter().zip(&batch.chunks) {
             n += 1;
-            if plan.first().map(|a| a.decoded.primitive) == truth.first().copied() {
-                first_ok += 1;
-            }
             if let (Some(a), Some(t)) = (plan.first(), truth.first()) {
+                if a.decoded.primitive == *t {
+                    first_ok += 1;
+                }
                 tally.add(*t, a.decoded);
             }
             for (a, t) in plan.iter().zip(truth) {
