@@ -31,7 +31,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::codec::{ConvVaeConfig, LtxVaeConfig};
 use crate::error::ModelError;
-use crate::flow::ActionNormalizer;
+use crate::flow::{ActionNormalizer, TauSampling};
 use crate::text::T5Config;
 use crate::transformer::{DualBranchConfig, Variant};
 
@@ -139,6 +139,11 @@ pub struct WorldFlyConfig {
     pub denoising_steps: usize,
     /// lambda in L = L_W + lambda L_A (paper: 1).
     pub lambda_action: f64,
+    /// How training draws the flow time tau (`flow::TauSampling`; the paper
+    /// does not say). A training choice, recorded so a model directory says
+    /// how it was trained; inference does not read it.
+    #[serde(default)]
+    pub tau_sampling: TauSampling,
     /// Standard deviation of the action noise the sampler starts from
     /// (tau = 1). 1 is the trained prior (the paper's sampler); below 1 is
     /// the "temperature" knob of flow / diffusion policies: samples move
@@ -189,6 +194,7 @@ impl WorldFlyConfig {
             action_vote_decay: 0.2,
             denoising_steps: 50,
             lambda_action: 1.0,
+            tau_sampling: TauSampling::Uniform,
             action_noise_scale: 1.0,
             action_normalizer: ActionNormalizer::from_table(),
             text,
@@ -238,6 +244,7 @@ impl WorldFlyConfig {
             // `--denoising-steps` (server, sim-client) can ask for more.
             denoising_steps: 10,
             lambda_action: 1.0,
+            tau_sampling: TauSampling::Uniform,
             action_noise_scale: 1.0,
             action_normalizer: ActionNormalizer::from_table(),
             text,
@@ -281,6 +288,7 @@ impl WorldFlyConfig {
             action_vote_decay: 0.2,
             denoising_steps: 50,
             lambda_action: 1.0,
+            tau_sampling: TauSampling::Uniform,
             action_noise_scale: 1.0,
             action_normalizer: ActionNormalizer::from_table(),
             text,
@@ -385,6 +393,7 @@ impl WorldFlyConfig {
         if !self.lambda_action.is_finite() || self.lambda_action < 0.0 {
             return Err(ModelError::config("lambda_action", "must be finite and >= 0"));
         }
+        self.tau_sampling.validate().map_err(|e| ModelError::config("tau_sampling", e))?;
         if self.image_height == 0 || self.image_width == 0 {
             return Err(ModelError::config("image_height", "image size must be positive"));
         }

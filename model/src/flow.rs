@@ -2,8 +2,11 @@
 //! Noising" and "Training Objective").
 //!
 //! * One tau per sample, shared by both branches (same signal-to-noise ratio
-//!   for frames and actions). Sampled uniformly in [0, 1] (the paper does not
-//!   say; uniform is the plain rectified-flow choice).
+//!   for frames and actions). The paper does not say how tau is drawn;
+//!   [`TauSampling`] (`tau_sampling` in `config.json`, `trainer --tau-beta`):
+//!   uniform in [0, 1] by default (the plain rectified-flow choice), or
+//!   Beta(a, 1), which puts more of the updates near tau = 1 (pure noise),
+//!   as pi-0 does.
 //! * `x_tau = (1 - tau) x + tau eps`; both heads predict the constant velocity
 //!   `eps - x`; history latents stay clean.
 //! * `L_W` is over the future latents only, `L_A` over the K actions;
@@ -196,6 +199,50 @@ impl ActionNormalizer {
     }
 }
 
+/// How the flow time tau of a training sample is drawn (tau = 0: data, 1:
+/// noise). Stored in `config.json` as `tau_sampling`; absent in configs
+/// written before 18 Dec, which means `uniform`.
+///
+/// Why it matters here: with the `cells` targets, primitives sit about 2
+/// apart per component, so `x_tau` already shows which primitive it is
+/// heading for once `tau` is below about 0.7. Only the noisier updates make
+/// the action branch decide the primitive from the instruction and the
+/// frames; uniform tau spends most updates on refining a decision `x_tau`
+/// already carries. `Beta(a, 1)` (density proportional to `tau^(a-1)`) moves
+/// updates to the noisy end: `a = 3` puts half of them above tau = 0.79.
+/// On the policy probe (`trainer/scripts/policy_probe.py flow`, 103k
+/// samples) it doubles the accuracy on turns (trainer/README.md).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "kebab-case")]
+pub enum TauSampling {
+    /// tau ~ U[0, 1].
+    #[default]
+    Uniform,
+    /// tau ~ Beta(a, 1), drawn as `u^(1/a)` with u ~ U[0, 1]; a = 1 is uniform.
+    Beta { a: f64 },
+}
+
+impl TauSampling {
+    /// Checks the parameter (a finite and positive).
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        match self {
+            TauSampling::Uniform => Ok(()),
+            TauSampling::Beta { a } if a.is_finite() && *a > 0.0 => Ok(()),
+            TauSampling::Beta { a } => Err(format!("Beta(a, 1) needs a finite a > 0, got {a}")),
+        }
+    }
+
+    /// One draw in [0, 1]. Both kinds consume one `f32` from `rng`, the
+    /// draw uniform runs have always made (their runs reproduce bit for bit).
+    pub fn draw(&self, rng: &mut ChaCha8Rng) -> f32 {
+        let u = rng.random::<f32>();
+        match self {
+            TauSampling::Uniform => u,
+            TauSampling::Beta { a } => (u as f64).powf(1.0 / a) as f32,
+        }
+    }
+}
+
 /// The clean data of a training batch (all on one device).
 #[derive(Debug, Clone)]
 pub struct FlowTargets {
@@ -227,11 +274,12 @@ pub fn seeded_normal(rng: &mut ChaCha8Rng, shape: &[usize], device: &Device) -> 
 }
 
 impl FlowNoise {
-    /// Draws tau ~ U[0, 1] per sample and Gaussian noise for both targets.
-    pub fn sample(targets: &FlowTargets, rng: &mut ChaCha8Rng) -> Result<Self> {
+    /// Draws one tau per sample (`tau_sampling`) and Gaussian noise for both
+    /// targets.
+    pub fn sample(targets: &FlowTargets, tau_sampling: TauSampling, rng: &mut ChaCha8Rng) -> Result<Self> {
         let device = targets.actions.device();
         let b = targets.actions.dim(0)?;
-        let taus: Vec<f32> = (0..b).map(|_| rng.random::<f32>()).collect();
+        let taus: Vec<f32> = (0..b).map(|_| tau_sampling.draw(rng)).collect();
         let tau = Tensor::from_vec(taus, b, &Device::Cpu)?.to_device(device)?;
         let world = match &targets.future {
             Some(f) => Some(seeded_normal(rng, f.dims(), device)?),
@@ -408,6 +456,32 @@ mod tests {
         let mut m = affine.target(Primitive::Forward3m);
         m[2] += 0.1;
         assert!(!decode_action(&affine.denormalise(&m)).valid);
+    }
+
+    #[test]
+    fn tau_beta_leans_to_the_noise_and_uniform_keeps_its_stream() {
+        use rand::SeedableRng;
+        let draws = |t: TauSampling| -> Vec<f32> {
+            let mut rng = ChaCha8Rng::seed_from_u64(7);
+            (0..20_000).map(|_| t.draw(&mut rng)).collect()
+        };
+        // Uniform is exactly the stream of plain f32 draws (earlier runs reproduce).
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let plain: Vec<f32> = (0..20_000).map(|_| rng.random::<f32>()).collect();
+        assert_eq!(draws(TauSampling::Uniform), plain);
+        // Beta(3, 1): mean a / (a + 1) = 0.75, median 0.5^(1/3) = 0.794, all in [0, 1].
+        let b = draws(TauSampling::Beta { a: 3.0 });
+        assert!(b.iter().all(|t| (0.0..=1.0).contains(t)));
+        let mean = b.iter().map(|&t| t as f64).sum::<f64>() / b.len() as f64;
+        assert!((mean - 0.75).abs() < 0.01, "{mean}");
+        let above = b.iter().filter(|&&t| t > 0.794).count() as f64 / b.len() as f64;
+        assert!((above - 0.5).abs() < 0.02, "{above}");
+        // Beta(1, 1) is the uniform draw.
+        assert_eq!(draws(TauSampling::Beta { a: 1.0 }), plain);
+        assert!(TauSampling::Beta { a: 0.0 }.validate().is_err());
+        assert!(TauSampling::Beta { a: f64::NAN }.validate().is_err());
+        let j = serde_json::to_value(TauSampling::Beta { a: 3.0 }).unwrap();
+        assert_eq!((j["kind"].as_str(), j["a"].as_f64()), (Some("beta"), Some(3.0)));
     }
 
     #[test]

@@ -59,7 +59,7 @@ fn every_variable_of_every_variant_gets_a_finite_nonzero_gradient() {
         let e = text_encoder.forward(&ids, &mask).unwrap();
         let text = model.prepare_text(&e, &mask).unwrap();
         let t = targets(&cfg, b, 1);
-        let noise = FlowNoise::sample(&t, &mut ChaCha8Rng::seed_from_u64(2)).unwrap();
+        let noise = FlowNoise::sample(&t, cfg.tau_sampling, &mut ChaCha8Rng::seed_from_u64(2)).unwrap();
         let loss = flow_matching_loss(&model, &text, &t, &noise, cfg.lambda_action).unwrap();
         assert_eq!(loss.world.is_some(), variant.has_world_branch());
         let grads = loss.total.backward().unwrap();
@@ -182,7 +182,7 @@ fn tiny_model_overfits_and_sampler_recovers_the_training_actions() {
         let text = model.prepare_text(&text_big, &mask_big).unwrap();
         let mut sum = 0.0;
         for _ in 0..4 {
-            let noise = FlowNoise::sample(&targets, &mut r).unwrap();
+            let noise = FlowNoise::sample(&targets, cfg.tau_sampling, &mut r).unwrap();
             sum += flow_matching_loss(&model, &text, &targets, &noise, 1.0).unwrap().total.to_scalar::<f32>().unwrap();
         }
         sum / 4.0
@@ -197,7 +197,7 @@ fn tiny_model_overfits_and_sampler_recovers_the_training_actions() {
     let t_train = std::time::Instant::now();
     for _ in 0..env_or("OVERFIT_STEPS", 300.0) as usize {
         let text = model.prepare_text(&text_big, &mask_big).unwrap();
-        let noise = FlowNoise::sample(&targets, &mut r).unwrap();
+        let noise = FlowNoise::sample(&targets, cfg.tau_sampling, &mut r).unwrap();
         let loss = flow_matching_loss(&model, &text, &targets, &noise, 1.0).unwrap();
         opt.backward_step(&loss.total).unwrap();
     }

@@ -58,7 +58,7 @@ fn main() -> anyhow::Result<()> {
         let t = Instant::now();
         let text = policy.text.forward(&ids, &mask)?;
         let ctx = policy.denoiser.prepare_text(&text, &mask)?;
-        let noise = FlowNoise::sample(&targets, &mut rng_for(0, Stream::Noise, i))?;
+        let noise = FlowNoise::sample(&targets, cfg.tau_sampling, &mut rng_for(0, Stream::Noise, i))?;
         let loss = flow_matching_loss(&policy.denoiser, &ctx, &targets, &noise, 1.0)?;
         let t_fwd = t.elapsed();
         let _g = loss.total.backward()?;

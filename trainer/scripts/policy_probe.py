@@ -77,6 +77,14 @@ for p, d, v in [(0, 0, 1), (1, 1, -1 / 3), (8, 1, 1 / 3), (9, 1, 1), (2, 2, 1), 
     TARGETS[p, d] = v
 # Forward 3 / 6 / 9 m count as one coarse class (speed, not direction).
 COARSE = torch.tensor([0, 1, 2, 3, 4, 5, 6, 7, 1, 1])
+TURNS = torch.tensor([2, 3])
+
+
+def accuracy(pred, ys):
+    """First action right, overall / coarse / on the samples whose expert turns."""
+    turn = torch.isin(ys, TURNS)
+    return (f"{(pred == ys).float().mean():.3f} (coarse {(COARSE[pred] == COARSE[ys]).float().mean():.3f}, "
+            f"turns {(pred[turn] == ys[turn]).float().mean():.3f} of {int(turn.sum())})")
 
 
 def classify(a):
@@ -97,7 +105,7 @@ def classify(a):
             row = []
             for s, (xs, ys) in sets.items():
                 pred = net(xs).argmax(1)
-                row.append(f"{s} {(pred == ys[:, 0]).float().mean():.3f} (coarse {(COARSE[pred] == COARSE[ys[:, 0]]).float().mean():.3f})")
+                row.append(f"{s} {accuracy(pred, ys[:, 0])}")
         print(f"classifier hidden={hidden}, {a.epochs} epochs: first-action accuracy " + ", ".join(row), flush=True)
     for s, (_, ys) in sets.items():
         p = torch.bincount(ys[:, 0], minlength=10).float() / len(ys)
@@ -133,13 +141,16 @@ def flow(a):
     net = FlowMlp(x.shape[1])
     opt = torch.optim.AdamW(net.parameters(), lr=1e-3, weight_decay=0.01)
     t0, seen = time.time(), 0
+    # "beta": tau ~ Beta(a, 1), density proportional to tau^(a-1), more weight
+    # near tau = 1 (pure noise), where the action must come from the inputs.
+    tau_beta = torch.distributions.Beta(a.beta_a, 1.0)
     for ep in range(a.epochs):
         perm = torch.randperm(len(x))
         for i in range(0, len(x) - a.batch + 1, a.batch):
             j = perm[i : i + a.batch]
             target = TARGETS[y[j]]
             eps = torch.randn_like(target)
-            tau = torch.rand(len(j)) if a.tau == "uniform" else torch.distributions.Beta(1.5, 1.0).sample((len(j),))
+            tau = torch.rand(len(j)) if a.tau == "uniform" else tau_beta.sample((len(j),))
             xt = (1 - tau[:, None, None]) * target + tau[:, None, None] * eps
             loss = ((net(x[j], xt, tau) - (eps - target)) ** 2).mean()
             opt.zero_grad(); loss.backward(); opt.step()
@@ -148,13 +159,13 @@ def flow(a):
             row = []
             for s in ("easy", "hard"):
                 pred = sample(net, sets[s][0])[:, 0]
-                row.append(f"{s} {(pred == sets[s][1][:, 0]).float().mean():.3f}")
+                row.append(f"{s} {accuracy(pred, sets[s][1][:, 0])}")
             print(f"epoch {ep + 1} ({seen} samples, {time.time() - t0:.0f} s): first-action accuracy " + ", ".join(row), flush=True)
     for scale in (1.0, 0.5, 0.0):
         row = []
         for s in ("easy", "hard"):
             pred, ys = sample(net, sets[s][0], scale=scale)[:, 0], sets[s][1][:, 0]
-            row.append(f"{s} {(pred == ys).float().mean():.3f} (coarse {(COARSE[pred] == COARSE[ys]).float().mean():.3f})")
+            row.append(f"{s} {accuracy(pred, ys)}")
         print(f"action noise scale {scale}: first-action accuracy " + ", ".join(row))
 
 
@@ -166,6 +177,7 @@ def main():
     ap.add_argument("--epochs", type=int, default=15)
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--tau", choices=["uniform", "beta"], default="uniform")
+    ap.add_argument("--beta-a", type=float, default=1.5, help="a of Beta(a, 1) for --tau beta")
     a = ap.parse_args()
     torch.set_num_threads(1)
     classify(a) if a.what == "classify" else flow(a)

@@ -126,6 +126,13 @@ struct Args {
     /// an L_W; for action-only it just scales the loss.
     #[arg(long)]
     lambda_action: Option<f64>,
+    /// Draw the flow time tau of each training sample from Beta(A, 1)
+    /// instead of U[0, 1]: more updates near pure noise, where the action
+    /// has to come from the instruction and frames (the paper does not say
+    /// how tau is drawn; pi-0 leans to the noisy end too). Recorded in
+    /// config.json and the checkpoints [default: uniform].
+    #[arg(long, value_name = "A")]
+    tau_beta: Option<f64>,
     /// Testing aid: stop abruptly after this many updates (no checkpoint, no
     /// model directory), as a kill -9 would.
     #[arg(long, hide = true)]
@@ -172,6 +179,7 @@ fn main() -> anyhow::Result<()> {
         holdout_fraction: a.holdout_fraction,
         export_checkpoint: a.export_checkpoint,
         lambda_action: a.lambda_action,
+        tau_beta: a.tau_beta,
         halt_after_step: a.halt_after_step,
         progress: !a.no_progress,
     };

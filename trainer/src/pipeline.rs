@@ -24,7 +24,7 @@ use serde::{Deserialize, Serialize};
 use worldfly_model::checkpoint as mckpt;
 use worldfly_model::codec::{psnr, ssim, ConvVae, FrameCodec, CONV_VAE_PREFIX};
 use worldfly_model::config::{CodecConfig, WorldFlyConfig};
-use worldfly_model::flow::{flow_matching_loss, FlowNoise, FlowTargets};
+use worldfly_model::flow::{flow_matching_loss, FlowNoise, FlowTargets, TauSampling};
 use worldfly_model::text::{pad_batch, InstructionTokenizer, T5TextEncoder, TokenizerModel};
 use worldfly_model::transformer::{DualBranchTransformer, Variant};
 use worldfly_proto::action::Primitive;
@@ -115,6 +115,11 @@ pub struct RunConfig {
     /// action branch; recorded in config.json and in every checkpoint.
     #[serde(default)]
     pub lambda_action: Option<f64>,
+    /// `--tau-beta A`: draw the flow time tau from Beta(A, 1) instead of
+    /// U[0, 1] (None: uniform; see `worldfly_model::flow::TauSampling`).
+    /// Recorded in config.json and in every checkpoint.
+    #[serde(default)]
+    pub tau_beta: Option<f64>,
     /// Test hook simulating `kill -9`: stop right after this many updates,
     /// with no checkpoint and no model directory.
     pub halt_after_step: Option<u64>,
@@ -149,6 +154,9 @@ pub struct TrainState {
     /// Action-loss weight of the run (checkpoints before 16 Dec: 1).
     #[serde(default = "default_lambda_action")]
     pub lambda_action: f64,
+    /// How tau was drawn (checkpoints before 18 Dec: uniform).
+    #[serde(default)]
+    pub tau_sampling: TauSampling,
 }
 
 fn default_lambda_action() -> f64 {
@@ -298,8 +306,11 @@ pub fn run(rc: &RunConfig, device: &Device) -> Result<RunSummary> {
     let mut cfg = model_config(&rc.preset, rc.variant)?;
     if let Some(lambda) = rc.lambda_action {
         cfg.lambda_action = lambda;
-        cfg.validate()?;
     }
+    if let Some(a) = rc.tau_beta {
+        cfg.tau_sampling = TauSampling::Beta { a };
+    }
+    cfg.validate()?;
     let CodecConfig::ConvVae(vae_cfg) = cfg.codec.clone() else {
         return Err(TrainerError::config(
             "preset",
@@ -582,6 +593,7 @@ fn train_policy(
             expect("data", state.dataset_fingerprint == train.ds.fingerprint, "another dataset".into())?;
             expect("vae", state.vae_sha256 == vae_sha, format!("another VAE (sha256 {})", state.vae_sha256))?;
             expect("lambda_action", state.lambda_action == cfg.lambda_action, format!("--lambda-action {}", state.lambda_action))?;
+            expect("tau_sampling", state.tau_sampling == cfg.tau_sampling, format!("tau sampling {:?}", state.tau_sampling))?;
             load_into_varmap(&policy.varmap, &dir.join("model.safetensors"), device)?;
             let moments = candle_core::safetensors::load(dir.join("optimizer.safetensors"), device)
                 .map_err(|e| TrainerError::corrupt(dir, format!("unreadable optimizer.safetensors: {e}")))?;
@@ -637,6 +649,7 @@ fn train_policy(
             dataset_fingerprint: train.ds.fingerprint.clone(),
             vae_sha256: vae_sha.to_string(),
             lambda_action: cfg.lambda_action,
+            tau_sampling: cfg.tau_sampling,
         };
         checkpoint::write(&ckpt_root, step, rc.keep_checkpoints, |d| {
             mckpt::save_varmaps(&d.join("model.safetensors"), &[&policy.varmap])?;
@@ -663,7 +676,7 @@ fn train_policy(
         let text_out = policy.text.forward(&batch.ids, &batch.mask)?;
         let text_ctx = policy.denoiser.prepare_text(&text_out, &batch.mask)?;
         let mut rng = rng_for(rc.seed, Stream::Noise, step);
-        let noise = FlowNoise::sample(&batch.targets, &mut rng)?;
+        let noise = FlowNoise::sample(&batch.targets, cfg.tau_sampling, &mut rng)?;
         let loss = flow_matching_loss(&policy.denoiser, &text_ctx, &batch.targets, &noise, cfg.lambda_action)?;
         let mut grads = loss.total.backward()?;
         let grad_norm = clip_grad_norm(&mut grads, &var_list, rc.clip_norm)?;

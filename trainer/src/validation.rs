@@ -11,7 +11,7 @@
 use candle_core::Device;
 use worldfly_model::codec::{psnr, ssim, ConvVae, FrameCodec};
 use worldfly_model::config::WorldFlyConfig;
-use worldfly_model::flow::{decode_actions, euler_sample, flow_matching_loss, invalid_rate, FlowNoise};
+use worldfly_model::flow::{decode_actions, euler_sample, flow_matching_loss, invalid_rate, FlowNoise, TauSampling};
 use worldfly_model::preprocess::rgb8_to_tensor;
 use worldfly_model::text::InstructionTokenizer;
 use worldfly_proto::action::{DecodedAction, Primitive, NUM_PRIMITIVES};
@@ -99,7 +99,10 @@ pub(crate) fn validate(
         let text_out = policy.text.forward(&batch.ids, &batch.mask)?;
         let text_ctx = policy.denoiser.prepare_text(&text_out, &batch.mask)?;
         let mut rng = rng_for(rc.seed, Stream::Validation, 1 + bi as u64);
-        let noise = FlowNoise::sample(&batch.targets, &mut rng)?;
+        // Uniform tau whatever the run trained with: the held-out flow loss
+        // is then the same quantity (the loss averaged over all tau) for
+        // every run, comparable across `--tau-beta` settings.
+        let noise = FlowNoise::sample(&batch.targets, TauSampling::Uniform, &mut rng)?;
         let loss = flow_matching_loss(&policy.denoiser, &text_ctx, &batch.targets, &noise, cfg.lambda_action)?;
         loss_sum += scalar(&loss.total)?;
         batches += 1;

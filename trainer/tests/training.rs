@@ -188,6 +188,50 @@ fn lambda_action_weights_the_loss_and_is_checked_on_resume() {
 }
 
 #[test]
+fn tau_beta_changes_the_noise_draw_and_is_checked_on_resume() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let data = tmp.path().join("data");
+    common::make_dataset(&data, 3, 5);
+
+    // A bad shape is refused, naming the field, before any stage runs.
+    let mut bad = common::tiny_run(&data, &tmp.path().join("bad"), 4);
+    bad.tau_beta = Some(0.0);
+    let err = pipeline::run(&bad, &Device::Cpu).expect_err("Beta(0, 1) must be refused");
+    assert!(err.to_string().contains("tau_sampling"), "{err}");
+    assert!(!bad.work_dir.exists(), "nothing is built for a refused run");
+
+    // The same seed, uniform and Beta(3, 1): same weights and batches at
+    // step 1, so a different loss can only come from the tau draw.
+    let mut uniform = common::tiny_run(&data, &tmp.path().join("uniform"), 8);
+    uniform.vae_steps = 2;
+    uniform.halt_after_step = Some(1);
+    pipeline::run(&uniform, &Device::Cpu).expect("uniform run");
+    let mut rc = common::tiny_run(&data, &tmp.path().join("beta"), 8);
+    common::copy_stages(&uniform.work_dir, &rc.work_dir);
+    rc.vae_steps = 2;
+    rc.tau_beta = Some(3.0);
+    rc.halt_after_step = Some(6);
+    pipeline::run(&rc, &Device::Cpu).expect("halted beta run");
+    let first = |dir: &std::path::Path| read_log(&dir.join("training_log.jsonl")).expect("log")[0].clone();
+    let (u, b) = (first(&uniform.work_dir), first(&rc.work_dir));
+    assert_eq!(u.step, b.step);
+    assert_ne!(u.loss, b.loss, "--tau-beta must change what tau the first update draws");
+
+    // Resuming with uniform tau would change the objective mid-run.
+    rc.halt_after_step = None;
+    rc.resume = true;
+    let mut other = rc.clone();
+    other.tau_beta = None;
+    let err = pipeline::run(&other, &Device::Cpu).expect_err("another tau sampling must be refused on resume");
+    assert!(matches!(err, TrainerError::Config { .. }) && err.to_string().contains("Beta"), "{err}");
+
+    let done = pipeline::run(&rc, &Device::Cpu).expect("resumed run");
+    assert_eq!(done.step, 8);
+    let cfg: serde_json::Value = serde_json::from_slice(&std::fs::read(rc.out.join("config.json")).expect("cfg")).expect("json");
+    assert_eq!(cfg["tau_sampling"], serde_json::json!({"kind": "beta", "a": 3.0}));
+}
+
+#[test]
 fn action_only_variant_trains_from_the_same_command() {
     let tmp = tempfile::tempdir().expect("tempdir");
     let data = tmp.path().join("data");

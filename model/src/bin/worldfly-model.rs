@@ -319,7 +319,7 @@ fn bench(preset: &str, variant: &str, iters: usize, batch: usize) -> Result<()> 
     let t = time_it(iters.min(3), || {
         let e = t5.forward(&ids, &mask)?;
         let tctx = den.prepare_text(&e, &mask)?;
-        let noise = FlowNoise::sample(&targets, &mut rng)?;
+        let noise = FlowNoise::sample(&targets, cfg.tau_sampling, &mut rng)?;
         let loss = flow_matching_loss(&den, &tctx, &targets, &noise, cfg.lambda_action)?;
         opt.backward_step(&loss.total)?;
         Ok(())

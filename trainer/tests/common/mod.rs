@@ -45,6 +45,7 @@ pub fn tiny_run(data: &Path, root: &Path, steps: u64) -> RunConfig {
         holdout_fraction: 0.2,
         export_checkpoint: false,
         lambda_action: None,
+        tau_beta: None,
         halt_after_step: None,
         progress: false,
     }
