@@ -5,7 +5,7 @@ mod common;
 use candle_core::Device;
 use worldfly_model::plan::{FrameInput, Instruction, PlanInput, Rgb8Image, WorldFly};
 use worldfly_model::transformer::Variant;
-use worldfly_trainer::pipeline;
+use worldfly_trainer::pipeline::{self, RunConfig};
 use worldfly_trainer::report::read_log;
 use worldfly_trainer::TrainerError;
 
@@ -174,17 +174,25 @@ fn lambda_action_weights_the_loss_and_is_checked_on_resume() {
     }
 
     // Resuming with the preset's weight would change the objective mid-run.
+    let cfg = refused_with_other_setting_then_finished(&rc, |o| o.lambda_action = None, "--lambda-action 3");
+    assert_eq!(cfg["lambda_action"], 3.0);
+}
+
+/// Resumes the halted run `rc` once with `other` applied (which must be
+/// refused as a config error containing `expect_in_error`), then as it was to
+/// the end (8 steps); returns the finished model's config.json.
+fn refused_with_other_setting_then_finished(rc: &RunConfig, other: impl Fn(&mut RunConfig), expect_in_error: &str) -> serde_json::Value {
+    let mut rc = rc.clone();
     rc.halt_after_step = None;
     rc.resume = true;
-    let mut other = rc.clone();
-    other.lambda_action = None;
-    let err = pipeline::run(&other, &Device::Cpu).expect_err("another lambda must be refused on resume");
-    assert!(matches!(err, TrainerError::Config { .. }) && err.to_string().contains("--lambda-action 3"), "{err}");
+    let mut changed = rc.clone();
+    other(&mut changed);
+    let err = pipeline::run(&changed, &Device::Cpu).expect_err("another setting must be refused on resume");
+    assert!(matches!(err, TrainerError::Config { .. }) && err.to_string().contains(expect_in_error), "{err}");
 
     let done = pipeline::run(&rc, &Device::Cpu).expect("resumed run");
     assert_eq!(done.step, 8);
-    let cfg: serde_json::Value = serde_json::from_slice(&std::fs::read(rc.out.join("config.json")).expect("cfg")).expect("json");
-    assert_eq!(cfg["lambda_action"], 3.0);
+    serde_json::from_slice(&std::fs::read(rc.out.join("config.json")).expect("cfg")).expect("json")
 }
 
 #[test]
@@ -218,16 +226,7 @@ fn tau_beta_changes_the_noise_draw_and_is_checked_on_resume() {
     assert_ne!(u.loss, b.loss, "--tau-beta must change what tau the first update draws");
 
     // Resuming with uniform tau would change the objective mid-run.
-    rc.halt_after_step = None;
-    rc.resume = true;
-    let mut other = rc.clone();
-    other.tau_beta = None;
-    let err = pipeline::run(&other, &Device::Cpu).expect_err("another tau sampling must be refused on resume");
-    assert!(matches!(err, TrainerError::Config { .. }) && err.to_string().contains("Beta"), "{err}");
-
-    let done = pipeline::run(&rc, &Device::Cpu).expect("resumed run");
-    assert_eq!(done.step, 8);
-    let cfg: serde_json::Value = serde_json::from_slice(&std::fs::read(rc.out.join("config.json")).expect("cfg")).expect("json");
+    let cfg = refused_with_other_setting_then_finished(&rc, |o| o.tau_beta = None, "Beta");
     assert_eq!(cfg["tau_sampling"], serde_json::json!({"kind": "beta", "a": 3.0}));
 }
 
