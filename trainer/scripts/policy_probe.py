@@ -161,7 +161,8 @@ def flow(a):
                 pred = sample(net, sets[s][0])[:, 0]
                 row.append(f"{s} {accuracy(pred, sets[s][1][:, 0])}")
             print(f"epoch {ep + 1} ({seen} samples, {time.time() - t0:.0f} s): first-action accuracy " + ", ".join(row), flush=True)
-    for scale in (1.0, 0.5, 0.0):
+    # Noise scale 1.0 is the last epoch's line above (same sampler, same seed).
+    for scale in (0.5, 0.0):
         row = []
         for s in ("easy", "hard"):
             pred, ys = sample(net, sets[s][0], scale=scale)[:, 0], sets[s][1][:, 0]
