@@ -31,7 +31,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::codec::{ConvVaeConfig, LtxVaeConfig};
 use crate::error::ModelError;
-use crate::flow::{ActionNormalizer, TauSampling};
+use crate::flow::{ActionNormalizer, ActionPrediction, TauSampling};
 use crate::text::T5Config;
 use crate::transformer::{DualBranchConfig, Variant};
 
@@ -144,6 +144,11 @@ pub struct WorldFlyConfig {
     /// how it was trained; inference does not read it.
     #[serde(default)]
     pub tau_sampling: TauSampling,
+    /// What the action head predicts (`flow::ActionPrediction`): the
+    /// velocity (the paper's, the default) or the clean action. Training and
+    /// inference both read it.
+    #[serde(default)]
+    pub action_prediction: ActionPrediction,
     /// Standard deviation of the action noise the sampler starts from
     /// (tau = 1). 1 is the trained prior (the paper's sampler); below 1 is
     /// the "temperature" knob of flow / diffusion policies: samples move
@@ -195,6 +200,7 @@ impl WorldFlyConfig {
             denoising_steps: 50,
             lambda_action: 1.0,
             tau_sampling: TauSampling::Uniform,
+            action_prediction: ActionPrediction::Velocity,
             action_noise_scale: 1.0,
             action_normalizer: ActionNormalizer::from_table(),
             text,
@@ -245,6 +251,7 @@ impl WorldFlyConfig {
             denoising_steps: 10,
             lambda_action: 1.0,
             tau_sampling: TauSampling::Uniform,
+            action_prediction: ActionPrediction::Velocity,
             action_noise_scale: 1.0,
             action_normalizer: ActionNormalizer::from_table(),
             text,
@@ -289,6 +296,7 @@ impl WorldFlyConfig {
             denoising_steps: 50,
             lambda_action: 1.0,
             tau_sampling: TauSampling::Uniform,
+            action_prediction: ActionPrediction::Velocity,
             action_noise_scale: 1.0,
             action_normalizer: ActionNormalizer::from_table(),
             text,

@@ -8,7 +8,10 @@
 //!   Beta(a, 1), which puts more of the updates near tau = 1 (pure noise),
 //!   as pi-0 does.
 //! * `x_tau = (1 - tau) x + tau eps`; both heads predict the constant velocity
-//!   `eps - x`; history latents stay clean.
+//!   `eps - x` (the paper's objective); history latents stay clean. The
+//!   action head may instead predict the clean action `x` itself
+//!   ([`ActionPrediction`], `action_prediction` in `config.json`, `trainer
+//!   --action-prediction x0`), sampled through the same straight path.
 //! * `L_W` is over the future latents only, `L_A` over the K actions;
 //!   `L = L_W + lambda L_A`. Both are *mean* squared errors per element (the
 //!   paper writes sums of squared norms; means keep lambda = 1 meaningful when
@@ -243,6 +246,74 @@ impl TauSampling {
     }
 }
 
+/// What the action branch's head outputs. Stored in `config.json` as
+/// `action_prediction`; absent in configs written before 18 Dec, which
+/// means `velocity`. The world branch always predicts the velocity.
+///
+/// * `velocity` (the paper's): the head predicts `eps - x`; `L_A` is the
+///   MSE of that velocity.
+/// * `x0`: the head predicts the clean normalised action `x`; `L_A` is the
+///   MSE of `x`, and the sampler integrates the velocity of the straight
+///   path through the prediction, `v = (x_tau - x_hat) / tau`.
+///
+/// The two are the same model up to the loss weighting: the velocity error
+/// is the x0 error divided by tau (`eps - x = (x_tau - x) / tau`), so the
+/// velocity loss weighs an update by `1 / tau^2` and spends most of its
+/// gradient on the nearly clean samples, where `x_tau` already shows the
+/// primitive. At pure noise the velocity head must also copy `eps` from its
+/// input to its output, which the x0 head does not. On the policy probe
+/// (`trainer/scripts/policy_probe.py flow --predict x0`, 103k samples,
+/// Beta(3, 1) tau) x0 prediction gets 56 / 48 % of the first actions / turns
+/// right on TEST-EASY, velocity 44 / 34 % (and 58 / 48 % only at 1M samples).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ActionPrediction {
+    /// The head predicts `eps - x`.
+    #[default]
+    Velocity,
+    /// The head predicts `x`.
+    X0,
+}
+
+impl ActionPrediction {
+    /// What the head is trained to output for clean actions `x` noised with `eps`.
+    pub fn head_target(self, x: &Tensor, eps: &Tensor) -> Result<Tensor> {
+        match self {
+            ActionPrediction::Velocity => eps - x,
+            ActionPrediction::X0 => Ok(x.clone()),
+        }
+    }
+
+    /// The velocity `d x_tau / d tau` the sampler integrates, from the head's
+    /// output at `x_tau` (`tau > 0`; the Euler sampler never evaluates 0).
+    pub fn velocity(self, head: Tensor, x_tau: &Tensor, tau: f64) -> Result<Tensor> {
+        match self {
+            ActionPrediction::Velocity => Ok(head),
+            ActionPrediction::X0 => (x_tau - head)? / tau,
+        }
+    }
+}
+
+impl std::fmt::Display for ActionPrediction {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            ActionPrediction::Velocity => "velocity",
+            ActionPrediction::X0 => "x0",
+        })
+    }
+}
+
+impl std::str::FromStr for ActionPrediction {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "velocity" => Ok(ActionPrediction::Velocity),
+            "x0" => Ok(ActionPrediction::X0),
+            other => Err(format!("unknown action prediction {other:?} (expected velocity or x0)")),
+        }
+    }
+}
+
 /// The clean data of a training batch (all on one device).
 #[derive(Debug, Clone)]
 pub struct FlowTargets {
@@ -311,13 +382,15 @@ pub fn interpolate(x: &Tensor, eps: &Tensor, tau: &Tensor) -> Result<Tensor> {
 
 /// The flow-matching loss for one batch. `text` must come from
 /// [`DualBranchTransformer::prepare_text`] on the (differentiable) text
-/// encoder output so its gradient reaches the encoder.
+/// encoder output so its gradient reaches the encoder. `prediction` says
+/// what the action head outputs (the config's `action_prediction`).
 pub fn flow_matching_loss(
     model: &DualBranchTransformer,
     text: &TextContext,
     targets: &FlowTargets,
     noise: &FlowNoise,
     lambda_action: f64,
+    prediction: ActionPrediction,
 ) -> Result<FlowLoss> {
     let history = model.prepare_history(&targets.history)?;
     let noisy_future = match (&targets.future, &noise.world) {
@@ -326,7 +399,7 @@ pub fn flow_matching_loss(
     };
     let noisy_actions = interpolate(&targets.actions, &noise.action, &noise.tau)?;
     let v = model.forward(&history, text, noisy_future.as_ref(), &noisy_actions, &noise.tau)?;
-    let action = (v.action - (&noise.action - &targets.actions)?)?.sqr()?.mean_all()?;
+    let action = (v.action - prediction.head_target(&targets.actions, &noise.action)?)?.sqr()?.mean_all()?;
     let world = match (v.world, &targets.future, &noise.world) {
         (Some(vw), Some(x), Some(eps)) => Some((vw - (eps - x)?)?.sqr()?.mean_all()?),
         _ => None,
@@ -348,7 +421,8 @@ pub struct Sample {
 }
 
 /// Euler integration from tau = 1 (the given noise) to tau = 0 in `steps`
-/// equal steps: `x <- x - (1/S) v(x, tau)`, both branches together.
+/// equal steps: `x <- x - (1/S) v(x, tau)`, both branches together; the
+/// action velocity comes from the head through `prediction`.
 pub fn euler_sample(
     model: &DualBranchTransformer,
     history: &HistoryContext,
@@ -356,6 +430,7 @@ pub fn euler_sample(
     world_noise: Option<Tensor>,
     action_noise: Tensor,
     steps: usize,
+    prediction: ActionPrediction,
 ) -> Result<Sample> {
     if steps == 0 {
         return Err(candle_core::Error::Msg("denoising steps must be at least 1".into()));
@@ -369,7 +444,8 @@ pub fn euler_sample(
         let tau_value = 1.0 - i as f64 * dt;
         let tau = Tensor::full(tau_value as f32, b, &device)?;
         let v = model.forward(history, text, future.as_ref(), &actions, &tau)?;
-        actions = (actions - (v.action * dt)?)?;
+        let va = prediction.velocity(v.action, &actions, tau_value)?;
+        actions = (actions - (va * dt)?)?;
         future = match (future, v.world) {
             (Some(f), Some(vw)) => Some((f - (vw * dt)?)?),
             (f, _) => f,
@@ -482,6 +558,30 @@ mod tests {
         assert!(TauSampling::Beta { a: f64::NAN }.validate().is_err());
         let j = serde_json::to_value(TauSampling::Beta { a: 3.0 }).unwrap();
         assert_eq!((j["kind"].as_str(), j["a"].as_f64()), (Some("beta"), Some(3.0)));
+    }
+
+    #[test]
+    fn x0_prediction_trains_on_the_clean_action_and_samples_its_straight_path() {
+        let dev = Device::Cpu;
+        let x = Tensor::new(&[[1.0f32, -1.0, 0.5]], &dev).unwrap();
+        let eps = Tensor::new(&[[0.3f32, 0.2, -2.0]], &dev).unwrap();
+        let vals = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert_eq!(vals(&ActionPrediction::Velocity.head_target(&x, &eps).unwrap()), vals(&(&eps - &x).unwrap()));
+        assert_eq!(vals(&ActionPrediction::X0.head_target(&x, &eps).unwrap()), vals(&x));
+        // A perfect x0 head gives the path's true velocity eps - x at every tau.
+        for tau in [1.0f64, 0.7, 0.1] {
+            let x_tau = interpolate(&x, &eps, &Tensor::new(&[tau as f32], &dev).unwrap()).unwrap();
+            let v = ActionPrediction::X0.velocity(x.clone(), &x_tau, tau).unwrap();
+            for (a, b) in vals(&v).iter().zip(vals(&(&eps - &x).unwrap())) {
+                assert!((a - b).abs() < 1e-5, "tau {tau}: {a} vs {b}");
+            }
+            let head = Tensor::new(&[[9.0f32, 9.0, 9.0]], &dev).unwrap();
+            assert_eq!(vals(&ActionPrediction::Velocity.velocity(head.clone(), &x_tau, tau).unwrap()), vals(&head));
+        }
+        assert_eq!(serde_json::to_value(ActionPrediction::X0).unwrap(), "x0");
+        assert_eq!(serde_json::to_value(ActionPrediction::default()).unwrap(), "velocity");
+        assert_eq!("x0".parse::<ActionPrediction>().unwrap(), ActionPrediction::X0);
+        assert!("eps".parse::<ActionPrediction>().unwrap_err().contains("velocity or x0"));
     }
 
     #[test]

@@ -480,7 +480,7 @@ impl WorldFly {
             an.push((seeded_normal(&mut rng, &[k, cfg.action_dim], dev)? * cfg.action_noise_scale)?);
         }
         let world_noise = if wn.is_empty() { None } else { Some(Tensor::stack(&wn, 0)?) };
-        let sample = euler_sample(&self.transformer, &history, &text, world_noise, Tensor::stack(&an, 0)?, steps)?;
+        let sample = euler_sample(&self.transformer, &history, &text, world_noise, Tensor::stack(&an, 0)?, steps, cfg.action_prediction)?;
         let plans = decode_actions(&sample.actions, &cfg.action_normalizer)?;
         let denoise_ms = ms(t0);
 

@@ -5,7 +5,8 @@ use candle_nn::{Optimizer, VarMap};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use worldfly_model::flow::{
-    decode_actions, euler_sample, flow_matching_loss, seeded_normal, ActionNormalizer, FlowNoise, FlowTargets,
+    decode_actions, euler_sample, flow_matching_loss, seeded_normal, ActionNormalizer, ActionPrediction, FlowNoise,
+    FlowTargets,
 };
 use worldfly_model::text::{T5TextEncoder, TokenizedInstruction};
 use worldfly_model::transformer::{DualBranchTransformer, Variant};
@@ -60,7 +61,7 @@ fn every_variable_of_every_variant_gets_a_finite_nonzero_gradient() {
         let text = model.prepare_text(&e, &mask).unwrap();
         let t = targets(&cfg, b, 1);
         let noise = FlowNoise::sample(&t, cfg.tau_sampling, &mut ChaCha8Rng::seed_from_u64(2)).unwrap();
-        let loss = flow_matching_loss(&model, &text, &t, &noise, cfg.lambda_action).unwrap();
+        let loss = flow_matching_loss(&model, &text, &t, &noise, cfg.lambda_action, cfg.action_prediction).unwrap();
         assert_eq!(loss.world.is_some(), variant.has_world_branch());
         let grads = loss.total.backward().unwrap();
         let data = vm.data().lock().unwrap();
@@ -146,7 +147,18 @@ fn coupling_carries_information_between_branches_only_in_worldfly() {
 /// sampler, run on the trained model, returns the training primitives.
 #[test]
 fn tiny_model_overfits_and_sampler_recovers_the_training_actions() {
-    let cfg = WorldFlyConfig::tiny();
+    overfit_and_sample(WorldFlyConfig::tiny());
+}
+
+/// The same with the action head predicting the clean action
+/// (`action_prediction: x0`): its loss and its sampler path agree, so the
+/// sampled chunks decode to the training primitives too.
+#[test]
+fn x0_action_head_overfits_and_sampler_recovers_the_training_actions() {
+    overfit_and_sample(WorldFlyConfig { action_prediction: ActionPrediction::X0, ..WorldFlyConfig::tiny() });
+}
+
+fn overfit_and_sample(cfg: WorldFlyConfig) {
     let dev = Device::Cpu;
     let vm = VarMap::new();
     // Seeded init: candle's own initialisers are unseeded, and an unlucky
@@ -183,7 +195,7 @@ fn tiny_model_overfits_and_sampler_recovers_the_training_actions() {
         let mut sum = 0.0;
         for _ in 0..4 {
             let noise = FlowNoise::sample(&targets, cfg.tau_sampling, &mut r).unwrap();
-            sum += flow_matching_loss(&model, &text, &targets, &noise, 1.0).unwrap().total.to_scalar::<f32>().unwrap();
+            sum += flow_matching_loss(&model, &text, &targets, &noise, 1.0, cfg.action_prediction).unwrap().total.to_scalar::<f32>().unwrap();
         }
         sum / 4.0
     };
@@ -198,7 +210,7 @@ fn tiny_model_overfits_and_sampler_recovers_the_training_actions() {
     for _ in 0..env_or("OVERFIT_STEPS", 300.0) as usize {
         let text = model.prepare_text(&text_big, &mask_big).unwrap();
         let noise = FlowNoise::sample(&targets, cfg.tau_sampling, &mut r).unwrap();
-        let loss = flow_matching_loss(&model, &text, &targets, &noise, 1.0).unwrap();
+        let loss = flow_matching_loss(&model, &text, &targets, &noise, 1.0, cfg.action_prediction).unwrap();
         opt.backward_step(&loss.total).unwrap();
     }
     eprintln!("train time {:?}", t_train.elapsed());
@@ -213,7 +225,7 @@ fn tiny_model_overfits_and_sampler_recovers_the_training_actions() {
     let mut r = ChaCha8Rng::seed_from_u64(77);
     let wn = seeded_normal(&mut r, &[n, cfg.chunk_length, c, h, w], &dev).unwrap();
     let an = seeded_normal(&mut r, &[n, cfg.chunk_length, 8], &dev).unwrap();
-    let s = euler_sample(&model, &hist, &text, Some(wn), an, 20).unwrap();
+    let s = euler_sample(&model, &hist, &text, Some(wn), an, 20, cfg.action_prediction).unwrap();
     let plans = decode_actions(&s.actions, &norm).unwrap();
     let mut correct = 0;
     for (plan, chunk) in plans.iter().zip(&chunks) {

@@ -116,6 +116,7 @@ class FlowMlp(torch.nn.Module):
     def __init__(self, d, h=256, k=4):
         super().__init__()
         self.k = k
+        self.predict = "velocity"
         self.cond = torch.nn.Sequential(torch.nn.Linear(d, h), torch.nn.ReLU(), torch.nn.Linear(h, h), torch.nn.ReLU())
         self.vel = torch.nn.Sequential(torch.nn.Linear(h + 8 * k + 64, h), torch.nn.ReLU(), torch.nn.Linear(h, h), torch.nn.ReLU(), torch.nn.Linear(h, 8 * k))
 
@@ -130,7 +131,11 @@ def sample(net, x, steps=10, scale=1.0, seed=1):
     with torch.no_grad():
         a = torch.randn(len(x), net.k, 8, generator=g) * scale
         for i in range(steps):
-            a = a - net(x, a, torch.full((len(x),), 1 - i / steps)) / steps
+            tau = torch.full((len(x),), 1 - i / steps)
+            out = net(x, a, tau)
+            # x0 prediction: the velocity (x_tau - x0) / tau of the straight path.
+            v = out if net.predict == "velocity" else (a - out) / tau[:, None, None]
+            a = a - v / steps
     return ((a[:, :, None] - TARGETS[None, None]) ** 2).sum(-1).argmin(-1)
 
 
@@ -139,6 +144,7 @@ def flow(a):
     x, y = sets["train"]
     torch.manual_seed(0)
     net = FlowMlp(x.shape[1])
+    net.predict = a.predict
     opt = torch.optim.AdamW(net.parameters(), lr=1e-3, weight_decay=0.01)
     t0, seen = time.time(), 0
     # "beta": tau ~ Beta(a, 1), density proportional to tau^(a-1), more weight
@@ -152,7 +158,8 @@ def flow(a):
             eps = torch.randn_like(target)
             tau = torch.rand(len(j)) if a.tau == "uniform" else tau_beta.sample((len(j),))
             xt = (1 - tau[:, None, None]) * target + tau[:, None, None] * eps
-            loss = ((net(x[j], xt, tau) - (eps - target)) ** 2).mean()
+            goal = eps - target if net.predict == "velocity" else target
+            loss = ((net(x[j], xt, tau) - goal) ** 2).mean()
             opt.zero_grad(); loss.backward(); opt.step()
             seen += len(j)
         if ep % 3 == 2 or ep == a.epochs - 1:
@@ -168,6 +175,16 @@ def flow(a):
             pred, ys = sample(net, sets[s][0], scale=scale)[:, 0], sets[s][1][:, 0]
             row.append(f"{s} {accuracy(pred, ys)}")
         print(f"action noise scale {scale}: first-action accuracy " + ", ".join(row))
+    if a.votes > 1:
+        # A sampled policy draws from p(action | inputs); the classifier takes
+        # its argmax. The most frequent primitive among K independent samples
+        # (noise seeds 1..K) estimates that argmax from the flow model.
+        row = []
+        for s in ("easy", "hard"):
+            preds = torch.stack([sample(net, sets[s][0], seed=k + 1)[:, 0] for k in range(a.votes)])
+            pred = torch.mode(preds, 0).values
+            row.append(f"{s} {accuracy(pred, sets[s][1][:, 0])}")
+        print(f"most frequent of {a.votes} samples: first-action accuracy " + ", ".join(row))
 
 
 def main():
@@ -179,6 +196,9 @@ def main():
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--tau", choices=["uniform", "beta"], default="uniform")
     ap.add_argument("--beta-a", type=float, default=1.5, help="a of Beta(a, 1) for --tau beta")
+    ap.add_argument("--predict", choices=["velocity", "x0"], default="velocity",
+                    help="what the MLP outputs: the velocity eps - x0 (the paper's loss) or x0 itself (MSE on x0; sampled through v = (x_tau - x0) / tau)")
+    ap.add_argument("--votes", type=int, default=1, help="also report the most frequent first action of K samples")
     a = ap.parse_args()
     torch.set_num_threads(1)
     classify(a) if a.what == "classify" else flow(a)

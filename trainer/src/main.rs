@@ -4,6 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::Parser;
+use worldfly_model::flow::ActionPrediction;
 use worldfly_model::text::TokenizerModel;
 use worldfly_model::transformer::Variant;
 use worldfly_trainer::pipeline::{self, PresetDefaults, RunConfig};
@@ -133,6 +134,13 @@ struct Args {
     /// config.json and the checkpoints [default: uniform].
     #[arg(long, value_name = "A")]
     tau_beta: Option<f64>,
+    /// What the action head predicts: `velocity` (eps - x, the paper's
+    /// objective) or `x0` (the clean action, sampled through the same
+    /// straight path; learns the primitive from far fewer samples on the
+    /// policy probe). Recorded in config.json and the checkpoints; the
+    /// server reads it [default: velocity].
+    #[arg(long, value_name = "velocity|x0")]
+    action_prediction: Option<ActionPrediction>,
     /// Testing aid: stop abruptly after this many updates (no checkpoint, no
     /// model directory), as a kill -9 would.
     #[arg(long, hide = true)]
@@ -180,6 +188,7 @@ fn main() -> anyhow::Result<()> {
         export_checkpoint: a.export_checkpoint,
         lambda_action: a.lambda_action,
         tau_beta: a.tau_beta,
+        action_prediction: a.action_prediction,
         halt_after_step: a.halt_after_step,
         progress: !a.no_progress,
     };

@@ -24,7 +24,7 @@ use serde::{Deserialize, Serialize};
 use worldfly_model::checkpoint as mckpt;
 use worldfly_model::codec::{psnr, ssim, ConvVae, FrameCodec, CONV_VAE_PREFIX};
 use worldfly_model::config::{CodecConfig, WorldFlyConfig};
-use worldfly_model::flow::{flow_matching_loss, FlowNoise, FlowTargets, TauSampling};
+use worldfly_model::flow::{flow_matching_loss, ActionPrediction, FlowNoise, FlowTargets, TauSampling};
 use worldfly_model::text::{pad_batch, InstructionTokenizer, T5TextEncoder, TokenizerModel};
 use worldfly_model::transformer::{DualBranchTransformer, Variant};
 use worldfly_proto::action::Primitive;
@@ -120,6 +120,12 @@ pub struct RunConfig {
     /// Recorded in config.json and in every checkpoint.
     #[serde(default)]
     pub tau_beta: Option<f64>,
+    /// `--action-prediction`: what the action head predicts (None: the
+    /// preset's, the paper's velocity; see
+    /// `worldfly_model::flow::ActionPrediction`). Recorded in config.json
+    /// and in every checkpoint.
+    #[serde(default)]
+    pub action_prediction: Option<ActionPrediction>,
     /// Test hook simulating `kill -9`: stop right after this many updates,
     /// with no checkpoint and no model directory.
     pub halt_after_step: Option<u64>,
@@ -157,6 +163,9 @@ pub struct TrainState {
     /// How tau was drawn (checkpoints before 18 Dec: uniform).
     #[serde(default)]
     pub tau_sampling: TauSampling,
+    /// What the action head predicts (checkpoints before 18 Dec: velocity).
+    #[serde(default)]
+    pub action_prediction: ActionPrediction,
 }
 
 fn default_lambda_action() -> f64 {
@@ -309,6 +318,9 @@ pub fn run(rc: &RunConfig, device: &Device) -> Result<RunSummary> {
     }
     if let Some(a) = rc.tau_beta {
         cfg.tau_sampling = TauSampling::Beta { a };
+    }
+    if let Some(p) = rc.action_prediction {
+        cfg.action_prediction = p;
     }
     cfg.validate()?;
     let CodecConfig::ConvVae(vae_cfg) = cfg.codec.clone() else {
@@ -594,6 +606,7 @@ fn train_policy(
             expect("vae", state.vae_sha256 == vae_sha, format!("another VAE (sha256 {})", state.vae_sha256))?;
             expect("lambda_action", state.lambda_action == cfg.lambda_action, format!("--lambda-action {}", state.lambda_action))?;
             expect("tau_sampling", state.tau_sampling == cfg.tau_sampling, format!("tau sampling {:?}", state.tau_sampling))?;
+            expect("action_prediction", state.action_prediction == cfg.action_prediction, format!("--action-prediction {}", state.action_prediction))?;
             load_into_varmap(&policy.varmap, &dir.join("model.safetensors"), device)?;
             let moments = candle_core::safetensors::load(dir.join("optimizer.safetensors"), device)
                 .map_err(|e| TrainerError::corrupt(dir, format!("unreadable optimizer.safetensors: {e}")))?;
@@ -650,6 +663,7 @@ fn train_policy(
             vae_sha256: vae_sha.to_string(),
             lambda_action: cfg.lambda_action,
             tau_sampling: cfg.tau_sampling,
+            action_prediction: cfg.action_prediction,
         };
         checkpoint::write(&ckpt_root, step, rc.keep_checkpoints, |d| {
             mckpt::save_varmaps(&d.join("model.safetensors"), &[&policy.varmap])?;
@@ -677,7 +691,7 @@ fn train_policy(
         let text_ctx = policy.denoiser.prepare_text(&text_out, &batch.mask)?;
         let mut rng = rng_for(rc.seed, Stream::Noise, step);
         let noise = FlowNoise::sample(&batch.targets, cfg.tau_sampling, &mut rng)?;
-        let loss = flow_matching_loss(&policy.denoiser, &text_ctx, &batch.targets, &noise, cfg.lambda_action)?;
+        let loss = flow_matching_loss(&policy.denoiser, &text_ctx, &batch.targets, &noise, cfg.lambda_action, cfg.action_prediction)?;
         let mut grads = loss.total.backward()?;
         let grad_norm = clip_grad_norm(&mut grads, &var_list, rc.clip_norm)?;
         let l = StepLoss {

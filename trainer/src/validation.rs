@@ -101,15 +101,18 @@ pub(crate) fn validate(
         let mut rng = rng_for(rc.seed, Stream::Validation, 1 + bi as u64);
         // Uniform tau whatever the run trained with: the held-out flow loss
         // is then the same quantity (the loss averaged over all tau) for
-        // every run, comparable across `--tau-beta` settings.
+        // every run, comparable across `--tau-beta` settings. Its action term
+        // is in the head's own units (the velocity MSE, or the clean-action
+        // MSE with `--action-prediction x0`): compare it only between runs of
+        // the same head; the action accuracies compare across all.
         let noise = FlowNoise::sample(&batch.targets, TauSampling::Uniform, &mut rng)?;
-        let loss = flow_matching_loss(&policy.denoiser, &text_ctx, &batch.targets, &noise, cfg.lambda_action)?;
+        let loss = flow_matching_loss(&policy.denoiser, &text_ctx, &batch.targets, &noise, cfg.lambda_action, cfg.action_prediction)?;
         loss_sum += scalar(&loss.total)?;
         batches += 1;
         let hist = policy.denoiser.prepare_history(&batch.targets.history)?;
         let world_noise = batch.targets.future.as_ref().map(|f| worldfly_model::flow::seeded_normal(&mut rng, f.dims(), device)).transpose()?;
         let action_noise = worldfly_model::flow::seeded_normal(&mut rng, batch.targets.actions.dims(), device)?;
-        let sample = euler_sample(&policy.denoiser, &hist, &text_ctx, world_noise, action_noise, rc.val_denoise_steps.max(1))?;
+        let sample = euler_sample(&policy.denoiser, &hist, &text_ctx, world_noise, action_noise, rc.val_denoise_steps.max(1), cfg.action_prediction)?;
         let plans = decode_actions(&sample.actions, &cfg.action_normalizer)?;
         invalid += invalid_rate(&plans) * plans.len() as f64;
         for (plan, truth) in plans.iter().zip(&batch.chunks) {

@@ -4,6 +4,7 @@ mod common;
 
 use candle_core::Device;
 use worldfly_model::plan::{FrameInput, Instruction, PlanInput, Rgb8Image, WorldFly};
+use worldfly_model::flow::ActionPrediction;
 use worldfly_model::transformer::Variant;
 use worldfly_trainer::pipeline::{self, RunConfig};
 use worldfly_trainer::report::read_log;
@@ -228,6 +229,37 @@ fn tau_beta_changes_the_noise_draw_and_is_checked_on_resume() {
     // Resuming with uniform tau would change the objective mid-run.
     let cfg = refused_with_other_setting_then_finished(&rc, |o| o.tau_beta = None, "Beta");
     assert_eq!(cfg["tau_sampling"], serde_json::json!({"kind": "beta", "a": 3.0}));
+}
+
+#[test]
+fn x0_action_prediction_changes_the_loss_and_is_checked_on_resume() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let data = tmp.path().join("data");
+    common::make_dataset(&data, 3, 5);
+
+    // Same seed, same tau and noise draws: only the action head's target
+    // differs, so the first update's action loss must too.
+    let mut velocity = common::tiny_run(&data, &tmp.path().join("velocity"), 8);
+    velocity.vae_steps = 2;
+    velocity.halt_after_step = Some(1);
+    pipeline::run(&velocity, &Device::Cpu).expect("velocity run");
+    let mut rc = common::tiny_run(&data, &tmp.path().join("x0"), 8);
+    common::copy_stages(&velocity.work_dir, &rc.work_dir);
+    rc.vae_steps = 2;
+    rc.action_prediction = Some(ActionPrediction::X0);
+    rc.halt_after_step = Some(6);
+    pipeline::run(&rc, &Device::Cpu).expect("halted x0 run");
+    let first = |dir: &std::path::Path| read_log(&dir.join("training_log.jsonl")).expect("log")[0].clone();
+    let (v, x) = (first(&velocity.work_dir), first(&rc.work_dir));
+    assert_eq!((v.step, v.loss_world), (x.step, x.loss_world), "the world branch's target is unchanged");
+    assert_ne!(v.loss_action, x.loss_action, "--action-prediction x0 must change what the action head is trained on");
+
+    // Resuming with the velocity head would change the objective mid-run;
+    // the finished run (validation sampled through the x0 head) records it.
+    let cfg = refused_with_other_setting_then_finished(&rc, |o| o.action_prediction = None, "--action-prediction x0");
+    assert_eq!(cfg["action_prediction"], "x0");
+    let model = WorldFly::load(&rc.out, &Device::Cpu).expect("WorldFly::load of the x0 directory");
+    assert_eq!(model.config().action_prediction, ActionPrediction::X0, "the server's loader reads the head kind");
 }
 
 #[test]

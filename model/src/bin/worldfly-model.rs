@@ -320,7 +320,7 @@ fn bench(preset: &str, variant: &str, iters: usize, batch: usize) -> Result<()> 
         let e = t5.forward(&ids, &mask)?;
         let tctx = den.prepare_text(&e, &mask)?;
         let noise = FlowNoise::sample(&targets, cfg.tau_sampling, &mut rng)?;
-        let loss = flow_matching_loss(&den, &tctx, &targets, &noise, cfg.lambda_action)?;
+        let loss = flow_matching_loss(&den, &tctx, &targets, &noise, cfg.lambda_action, cfg.action_prediction)?;
         opt.backward_step(&loss.total)?;
         Ok(())
     })?;

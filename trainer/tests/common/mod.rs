@@ -46,6 +46,7 @@ pub fn tiny_run(data: &Path, root: &Path, steps: u64) -> RunConfig {
         export_checkpoint: false,
         lambda_action: None,
         tau_beta: None,
+        action_prediction: None,
         halt_after_step: None,
         progress: false,
     }
