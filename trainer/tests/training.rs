@@ -2,12 +2,14 @@
 
 mod common;
 
+use std::path::Path;
+
 use candle_core::Device;
-use worldfly_model::plan::{FrameInput, Instruction, PlanInput, Rgb8Image, WorldFly};
 use worldfly_model::flow::ActionPrediction;
+use worldfly_model::plan::{FrameInput, Instruction, PlanInput, Rgb8Image, WorldFly};
 use worldfly_model::transformer::Variant;
 use worldfly_trainer::pipeline::{self, RunConfig};
-use worldfly_trainer::report::read_log;
+use worldfly_trainer::report::{read_log, LogEntry};
 use worldfly_trainer::TrainerError;
 
 #[test]
@@ -182,6 +184,26 @@ fn lambda_action_weights_the_loss_and_is_checked_on_resume() {
 /// Resumes the halted run `rc` once with `other` applied (which must be
 /// refused as a config error containing `expect_in_error`), then as it was to
 /// the end (8 steps); returns the finished model's config.json.
+/// The tiny run's first update with the defaults, and the same run (same
+/// stages, seed and batches) with `change` applied, halted after 6 of 8
+/// steps: the first log lines of both, and the changed run's config.
+fn first_update_with_and_without(tmp: &Path, data: &Path, change: impl Fn(&mut RunConfig)) -> (LogEntry, LogEntry, RunConfig) {
+    let mut base = common::tiny_run(data, &tmp.join("default"), 8);
+    base.vae_steps = 2;
+    base.halt_after_step = Some(1);
+    pipeline::run(&base, &Device::Cpu).expect("run with the defaults");
+    let mut rc = common::tiny_run(data, &tmp.join("changed"), 8);
+    common::copy_stages(&base.work_dir, &rc.work_dir);
+    rc.vae_steps = 2;
+    change(&mut rc);
+    rc.halt_after_step = Some(6);
+    pipeline::run(&rc, &Device::Cpu).expect("halted run with the setting changed");
+    let first = |dir: &Path| read_log(&dir.join("training_log.jsonl")).expect("log")[0].clone();
+    let (a, b) = (first(&base.work_dir), first(&rc.work_dir));
+    assert_eq!((a.step, b.step), (1, 1));
+    (a, b, rc)
+}
+
 fn refused_with_other_setting_then_finished(rc: &RunConfig, other: impl Fn(&mut RunConfig), expect_in_error: &str) -> serde_json::Value {
     let mut rc = rc.clone();
     rc.halt_after_step = None;
@@ -211,19 +233,7 @@ fn tau_beta_changes_the_noise_draw_and_is_checked_on_resume() {
 
     // The same seed, uniform and Beta(3, 1): same weights and batches at
     // step 1, so a different loss can only come from the tau draw.
-    let mut uniform = common::tiny_run(&data, &tmp.path().join("uniform"), 8);
-    uniform.vae_steps = 2;
-    uniform.halt_after_step = Some(1);
-    pipeline::run(&uniform, &Device::Cpu).expect("uniform run");
-    let mut rc = common::tiny_run(&data, &tmp.path().join("beta"), 8);
-    common::copy_stages(&uniform.work_dir, &rc.work_dir);
-    rc.vae_steps = 2;
-    rc.tau_beta = Some(3.0);
-    rc.halt_after_step = Some(6);
-    pipeline::run(&rc, &Device::Cpu).expect("halted beta run");
-    let first = |dir: &std::path::Path| read_log(&dir.join("training_log.jsonl")).expect("log")[0].clone();
-    let (u, b) = (first(&uniform.work_dir), first(&rc.work_dir));
-    assert_eq!(u.step, b.step);
+    let (u, b, rc) = first_update_with_and_without(tmp.path(), &data, |rc| rc.tau_beta = Some(3.0));
     assert_ne!(u.loss, b.loss, "--tau-beta must change what tau the first update draws");
 
     // Resuming with uniform tau would change the objective mid-run.
@@ -239,19 +249,8 @@ fn x0_action_prediction_changes_the_loss_and_is_checked_on_resume() {
 
     // Same seed, same tau and noise draws: only the action head's target
     // differs, so the first update's action loss must too.
-    let mut velocity = common::tiny_run(&data, &tmp.path().join("velocity"), 8);
-    velocity.vae_steps = 2;
-    velocity.halt_after_step = Some(1);
-    pipeline::run(&velocity, &Device::Cpu).expect("velocity run");
-    let mut rc = common::tiny_run(&data, &tmp.path().join("x0"), 8);
-    common::copy_stages(&velocity.work_dir, &rc.work_dir);
-    rc.vae_steps = 2;
-    rc.action_prediction = Some(ActionPrediction::X0);
-    rc.halt_after_step = Some(6);
-    pipeline::run(&rc, &Device::Cpu).expect("halted x0 run");
-    let first = |dir: &std::path::Path| read_log(&dir.join("training_log.jsonl")).expect("log")[0].clone();
-    let (v, x) = (first(&velocity.work_dir), first(&rc.work_dir));
-    assert_eq!((v.step, v.loss_world), (x.step, x.loss_world), "the world branch's target is unchanged");
+    let (v, x, rc) = first_update_with_and_without(tmp.path(), &data, |rc| rc.action_prediction = Some(ActionPrediction::X0));
+    assert_eq!(v.loss_world, x.loss_world, "the world branch's target is unchanged");
     assert_ne!(v.loss_action, x.loss_action, "--action-prediction x0 must change what the action head is trained on");
 
     // Resuming with the velocity head would change the objective mid-run;
