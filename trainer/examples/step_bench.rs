@@ -59,7 +59,7 @@ fn main() -> anyhow::Result<()> {
         let text = policy.text.forward(&ids, &mask)?;
         let ctx = policy.denoiser.prepare_text(&text, &mask)?;
         let noise = FlowNoise::sample(&targets, cfg.tau_sampling, &mut rng_for(0, Stream::Noise, i))?;
-        let loss = flow_matching_loss(&policy.denoiser, &ctx, &targets, &noise, 1.0)?;
+        let loss = flow_matching_loss(&policy.denoiser, &ctx, &targets, &noise, 1.0, cfg.action_prediction)?;
         let t_fwd = t.elapsed();
         let _g = loss.total.backward()?;
         let dt = t.elapsed();
