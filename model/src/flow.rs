@@ -265,6 +265,9 @@ impl TauSampling {
 /// (`trainer/scripts/policy_probe.py flow --predict x0`, 103k samples,
 /// Beta(3, 1) tau) x0 prediction gets 56 / 48 % of the first actions / turns
 /// right on TEST-EASY, velocity 44 / 34 % (and 58 / 48 % only at 1M samples).
+/// The small transformer does not show that gain (action-only at 32k and
+/// 96k samples: no more turns right, a larger NE; trainer/README.md), so
+/// `velocity` stays the default.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum ActionPrediction {

@@ -137,8 +137,9 @@ struct Args {
     /// What the action head predicts: `velocity` (eps - x, the paper's
     /// objective) or `x0` (the clean action, sampled through the same
     /// straight path; learns the primitive from far fewer samples on the
-    /// policy probe). Recorded in config.json and the checkpoints; the
-    /// server reads it [default: velocity].
+    /// policy probe MLP, not so far in the transformer). Recorded in
+    /// config.json and the checkpoints; the server reads it [default:
+    /// velocity].
     #[arg(long, value_name = "velocity|x0")]
     action_prediction: Option<ActionPrediction>,
     /// Testing aid: stop abruptly after this many updates (no checkpoint, no
