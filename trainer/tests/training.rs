@@ -181,9 +181,6 @@ fn lambda_action_weights_the_loss_and_is_checked_on_resume() {
     assert_eq!(cfg["lambda_action"], 3.0);
 }
 
-/// Resumes the halted run `rc` once with `other` applied (which must be
-/// refused as a config error containing `expect_in_error`), then as it was to
-/// the end (8 steps); returns the finished model's config.json.
 /// The tiny run's first update with the defaults, and the same run (same
 /// stages, seed and batches) with `change` applied, halted after 6 of 8
 /// steps: the first log lines of both, and the changed run's config.
@@ -204,6 +201,9 @@ fn first_update_with_and_without(tmp: &Path, data: &Path, change: impl Fn(&mut R
     (a, b, rc)
 }
 
+/// Resumes the halted run `rc` once with `other` applied (which must be
+/// refused as a config error containing `expect_in_error`), then as it was to
+/// the end (8 steps); returns the finished model's config.json.
 fn refused_with_other_setting_then_finished(rc: &RunConfig, other: impl Fn(&mut RunConfig), expect_in_error: &str) -> serde_json::Value {
     let mut rc = rc.clone();
     rc.halt_after_step = None;
