@@ -113,10 +113,10 @@ def classify(a):
 
 
 class FlowMlp(torch.nn.Module):
-    def __init__(self, d, h=256, k=4):
+    def __init__(self, d, h=256, k=4, predict="velocity"):
         super().__init__()
         self.k = k
-        self.predict = "velocity"
+        self.predict = predict
         self.cond = torch.nn.Sequential(torch.nn.Linear(d, h), torch.nn.ReLU(), torch.nn.Linear(h, h), torch.nn.ReLU())
         self.vel = torch.nn.Sequential(torch.nn.Linear(h + 8 * k + 64, h), torch.nn.ReLU(), torch.nn.Linear(h, h), torch.nn.ReLU(), torch.nn.Linear(h, 8 * k))
 
@@ -143,8 +143,7 @@ def flow(a):
     sets = datasets(a)
     x, y = sets["train"]
     torch.manual_seed(0)
-    net = FlowMlp(x.shape[1])
-    net.predict = a.predict
+    net = FlowMlp(x.shape[1], predict=a.predict)
     opt = torch.optim.AdamW(net.parameters(), lr=1e-3, weight_decay=0.01)
     t0, seen = time.time(), 0
     # "beta": tau ~ Beta(a, 1), density proportional to tau^(a-1), more weight
