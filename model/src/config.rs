@@ -149,6 +149,12 @@ pub struct WorldFlyConfig {
     /// inference both read it.
     #[serde(default)]
     pub action_prediction: ActionPrediction,
+    /// Condition every adaLN on the mean-pooled instruction encoding as
+    /// well as on tau (`transformer::DualBranchConfig::pooled_text`; not the
+    /// paper's, which reads the instruction only through cross-attention).
+    /// Absent in configs written before 19 Dec: off. Changes the weights.
+    #[serde(default)]
+    pub pooled_text: bool,
     /// Standard deviation of the action noise the sampler starts from
     /// (tau = 1). 1 is the trained prior (the paper's sampler); below 1 is
     /// the "temperature" knob of flow / diffusion policies: samples move
@@ -201,6 +207,7 @@ impl WorldFlyConfig {
             lambda_action: 1.0,
             tau_sampling: TauSampling::Uniform,
             action_prediction: ActionPrediction::Velocity,
+            pooled_text: false,
             action_noise_scale: 1.0,
             action_normalizer: ActionNormalizer::from_table(),
             text,
@@ -252,6 +259,7 @@ impl WorldFlyConfig {
             lambda_action: 1.0,
             tau_sampling: TauSampling::Uniform,
             action_prediction: ActionPrediction::Velocity,
+            pooled_text: false,
             action_noise_scale: 1.0,
             action_normalizer: ActionNormalizer::from_table(),
             text,
@@ -297,6 +305,7 @@ impl WorldFlyConfig {
             lambda_action: 1.0,
             tau_sampling: TauSampling::Uniform,
             action_prediction: ActionPrediction::Velocity,
+            pooled_text: false,
             action_noise_scale: 1.0,
             action_normalizer: ActionNormalizer::from_table(),
             text,
@@ -369,6 +378,7 @@ impl WorldFlyConfig {
             mlp_ratio: self.mlp_ratio,
             time_embed_dim: self.time_embed_dim,
             action_dim: self.action_dim,
+            pooled_text: self.pooled_text,
         }
     }
 

@@ -19,6 +19,17 @@ fn env_or(name: &str, default: f64) -> f64 {
 }
 const VARIANTS: [Variant; 3] = [Variant::WorldFly, Variant::NoCoupling, Variant::ActionOnly];
 
+/// Every variant, with and without the pooled-instruction adaLN conditioning.
+fn tiny_configs() -> Vec<WorldFlyConfig> {
+    let mut out = Vec::new();
+    for variant in VARIANTS {
+        for pooled_text in [false, true] {
+            out.push(WorldFlyConfig { pooled_text, ..WorldFlyConfig::tiny().with_variant(variant) });
+        }
+    }
+    out
+}
+
 fn targets(cfg: &WorldFlyConfig, b: usize, seed: u64) -> FlowTargets {
     let dev = Device::Cpu;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
@@ -49,8 +60,8 @@ fn text_batch(cfg: &WorldFlyConfig, b: usize) -> (Tensor, Tensor) {
 
 #[test]
 fn every_variable_of_every_variant_gets_a_finite_nonzero_gradient() {
-    for variant in VARIANTS {
-        let cfg = WorldFlyConfig::tiny().with_variant(variant);
+    for cfg in tiny_configs() {
+        let variant = format!("{} pooled_text={}", cfg.variant, cfg.pooled_text);
         let vm = VarMap::new();
         let vb = seeded_var_builder(&vm, 5, &Device::Cpu);
         let text_encoder = T5TextEncoder::new(&cfg.text, vb.pp("text")).unwrap();
@@ -62,7 +73,7 @@ fn every_variable_of_every_variant_gets_a_finite_nonzero_gradient() {
         let t = targets(&cfg, b, 1);
         let noise = FlowNoise::sample(&t, cfg.tau_sampling, &mut ChaCha8Rng::seed_from_u64(2)).unwrap();
         let loss = flow_matching_loss(&model, &text, &t, &noise, cfg.lambda_action, cfg.action_prediction).unwrap();
-        assert_eq!(loss.world.is_some(), variant.has_world_branch());
+        assert_eq!(loss.world.is_some(), cfg.variant.has_world_branch());
         let grads = loss.total.backward().unwrap();
         let data = vm.data().lock().unwrap();
         assert!(!data.is_empty());
@@ -81,6 +92,10 @@ fn every_variable_of_every_variant_gets_a_finite_nonzero_gradient() {
             }
         }
         assert!(bad.is_empty(), "{variant}: {bad:#?}");
+        // pooled_text adds one map (weight and bias) per branch, which the checks above saw learn.
+        let pools = data.keys().filter(|n| n.contains("text_pool")).count();
+        let branches = if cfg.variant.has_world_branch() { 2 } else { 1 };
+        assert_eq!(pools, if cfg.pooled_text { 2 * branches } else { 0 }, "{variant}");
         // The analytic parameter count matches the built model.
         let built: usize = data.iter().filter(|(n, _)| n.starts_with("transformer.")).map(|(_, v)| v.elem_count()).sum();
         let db = cfg.dual_branch();
@@ -92,8 +107,8 @@ fn every_variable_of_every_variant_gets_a_finite_nonzero_gradient() {
 
 #[test]
 fn output_shapes_and_masked_text_padding() {
-    for variant in VARIANTS {
-        let cfg = WorldFlyConfig::tiny().with_variant(variant);
+    for cfg in tiny_configs() {
+        let variant = format!("{} pooled_text={}", cfg.variant, cfg.pooled_text);
         let vm = VarMap::new();
         let vb = seeded_var_builder(&vm, 5, &Device::Cpu);
         let model = DualBranchTransformer::new(&cfg.dual_branch(), vb).unwrap();
@@ -109,7 +124,7 @@ fn output_shapes_and_masked_text_padding() {
         assert_eq!(v.action.dims(), &[b, cfg.chunk_length, 8]);
         match v.world {
             Some(w) => assert_eq!(w.dims(), &[b, cfg.chunk_length, cfg.latent_channels, cfg.latent_height, cfg.latent_width]),
-            None => assert_eq!(variant, Variant::ActionOnly),
+            None => assert_eq!(cfg.variant, Variant::ActionOnly),
         }
         // Padding is masked: changing a padded text position changes nothing.
         let e2 = e.slice_assign(&[1..2, 4..5, 0..cfg.text_dim], &Tensor::ones((1, 1, cfg.text_dim), DType::F32, &Device::Cpu).unwrap()).unwrap();

@@ -142,6 +142,13 @@ struct Args {
     /// velocity].
     #[arg(long, value_name = "velocity|x0")]
     action_prediction: Option<ActionPrediction>,
+    /// Add the mean-pooled instruction encoding to the flow-time embedding
+    /// that every adaLN of both branches reads (SD3 / FLUX style), beside
+    /// the paper's cross-attention: a direct path from the whole instruction
+    /// to the action expert. Recorded in config.json and the checkpoints;
+    /// the server reads it [default: off, the paper's model].
+    #[arg(long)]
+    pooled_text: bool,
     /// Testing aid: stop abruptly after this many updates (no checkpoint, no
     /// model directory), as a kill -9 would.
     #[arg(long, hide = true)]
@@ -190,6 +197,7 @@ fn main() -> anyhow::Result<()> {
         lambda_action: a.lambda_action,
         tau_beta: a.tau_beta,
         action_prediction: a.action_prediction,
+        pooled_text: a.pooled_text,
         halt_after_step: a.halt_after_step,
         progress: !a.no_progress,
     };

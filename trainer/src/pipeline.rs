@@ -126,6 +126,11 @@ pub struct RunConfig {
     /// and in every checkpoint.
     #[serde(default)]
     pub action_prediction: Option<ActionPrediction>,
+    /// `--pooled-text`: condition every adaLN on the mean-pooled instruction
+    /// too (`WorldFlyConfig::pooled_text`). Recorded in config.json and in
+    /// every checkpoint.
+    #[serde(default)]
+    pub pooled_text: bool,
     /// Test hook simulating `kill -9`: stop right after this many updates,
     /// with no checkpoint and no model directory.
     pub halt_after_step: Option<u64>,
@@ -166,6 +171,9 @@ pub struct TrainState {
     /// What the action head predicts (checkpoints before 18 Dec: velocity).
     #[serde(default)]
     pub action_prediction: ActionPrediction,
+    /// Whether the adaLNs read the pooled instruction (checkpoints before 19 Dec: no).
+    #[serde(default)]
+    pub pooled_text: bool,
 }
 
 fn default_lambda_action() -> f64 {
@@ -322,6 +330,7 @@ pub fn run(rc: &RunConfig, device: &Device) -> Result<RunSummary> {
     if let Some(p) = rc.action_prediction {
         cfg.action_prediction = p;
     }
+    cfg.pooled_text |= rc.pooled_text;
     cfg.validate()?;
     let CodecConfig::ConvVae(vae_cfg) = cfg.codec.clone() else {
         return Err(TrainerError::config(
@@ -607,6 +616,8 @@ fn train_policy(
             expect("lambda_action", state.lambda_action == cfg.lambda_action, format!("--lambda-action {}", state.lambda_action))?;
             expect("tau_sampling", state.tau_sampling == cfg.tau_sampling, format!("tau sampling {:?}", state.tau_sampling))?;
             expect("action_prediction", state.action_prediction == cfg.action_prediction, format!("--action-prediction {}", state.action_prediction))?;
+            let pooled_flag = if state.pooled_text { "--pooled-text" } else { "no --pooled-text" };
+            expect("pooled_text", state.pooled_text == cfg.pooled_text, pooled_flag.into())?;
             load_into_varmap(&policy.varmap, &dir.join("model.safetensors"), device)?;
             let moments = candle_core::safetensors::load(dir.join("optimizer.safetensors"), device)
                 .map_err(|e| TrainerError::corrupt(dir, format!("unreadable optimizer.safetensors: {e}")))?;
@@ -664,6 +675,7 @@ fn train_policy(
             lambda_action: cfg.lambda_action,
             tau_sampling: cfg.tau_sampling,
             action_prediction: cfg.action_prediction,
+            pooled_text: cfg.pooled_text,
         };
         checkpoint::write(&ckpt_root, step, rc.keep_checkpoints, |d| {
             mckpt::save_varmaps(&d.join("model.safetensors"), &[&policy.varmap])?;

@@ -262,6 +262,28 @@ fn x0_action_prediction_changes_the_loss_and_is_checked_on_resume() {
 }
 
 #[test]
+fn pooled_text_adds_the_instruction_map_and_is_checked_on_resume() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let data = tmp.path().join("data");
+    common::make_dataset(&data, 3, 5);
+
+    let (off, on, rc) = first_update_with_and_without(tmp.path(), &data, |rc| rc.pooled_text = true);
+    assert_ne!(off.loss_action, on.loss_action, "--pooled-text must change what conditions the action expert");
+
+    // Resuming without it would drop weights mid-run; the finished model
+    // records it, carries one pooled map per branch, and loads for serving.
+    let cfg = refused_with_other_setting_then_finished(&rc, |o| o.pooled_text = false, "--pooled-text");
+    assert_eq!(cfg["pooled_text"], true);
+    let weights = candle_core::safetensors::load(rc.out.join("model.safetensors"), &Device::Cpu).expect("weights");
+    for branch in ["world", "action"] {
+        let name = format!("transformer.{branch}.time.text_pool.weight");
+        assert!(weights.contains_key(&name), "{name} missing from the model directory");
+    }
+    let model = WorldFly::load(&rc.out, &Device::Cpu).expect("WorldFly::load of the pooled-text directory");
+    assert!(model.config().pooled_text, "the server's loader reads pooled_text");
+}
+
+#[test]
 fn action_only_variant_trains_from_the_same_command() {
     let tmp = tempfile::tempdir().expect("tempdir");
     let data = tmp.path().join("data");

@@ -94,6 +94,11 @@ pub struct DualBranchConfig {
     pub time_embed_dim: usize,
     /// Action vector width (8).
     pub action_dim: usize,
+    /// Add a projection of the mean-pooled instruction encoding to the flow
+    /// time embedding that drives every adaLN of both branches (SD3 / FLUX
+    /// add their pooled text vector the same way). Off in the paper, which
+    /// reads the instruction only through cross-attention.
+    pub pooled_text: bool,
 }
 
 impl DualBranchConfig {

@@ -14,7 +14,11 @@
 //!   is 3 x 49 extra tokens of width 512, small next to the world branch.
 //! * **Shared flow time**: tau -> sinusoidal (tau x 1000, `time_embed_dim`
 //!   frequencies, DiT) -> per-branch MLP -> SiLU -> adaLN in every block of
-//!   both branches and in both output heads.
+//!   both branches and in both output heads. With `pooled_text` (not the
+//!   paper's), a linear map of the instruction encoding's masked mean is
+//!   added before the final SiLU, so every adaLN also reads the whole
+//!   instruction (SD3 / FLUX condition on a pooled text vector the same way);
+//!   cross-attention is unchanged.
 //! * **Layers**: `num_layers` layers; layer i (1-based) with i % N == 0 is a
 //!   Dual-Branch Coupling Block (see [`blocks`]), the others are Instruction
 //!   Attention Blocks. The `no-coupling` variant builds the coupling layers
@@ -96,22 +100,32 @@ impl GridPositions {
     }
 }
 
-/// tau embedding MLP of one branch.
+/// tau embedding MLP of one branch, optionally joined by the pooled instruction.
 #[derive(Debug, Clone)]
 struct TimeEmbedding {
     fc1: Linear,
     fc2: Linear,
+    /// `text_dim -> width` map of the pooled instruction (`pooled_text`).
+    text_pool: Option<Linear>,
     dim: usize,
 }
 
 impl TimeEmbedding {
-    fn new(dim: usize, width: usize, vb: VarBuilder) -> Result<Self> {
-        Ok(Self { fc1: linear(dim, width, true, vb.pp("fc1"))?, fc2: linear(width, width, true, vb.pp("fc2"))?, dim })
+    fn new(dim: usize, width: usize, pooled_text_dim: Option<usize>, vb: VarBuilder) -> Result<Self> {
+        let text_pool = match pooled_text_dim {
+            Some(t) => Some(linear(t, width, true, vb.pp("text_pool"))?),
+            None => None,
+        };
+        Ok(Self { fc1: linear(dim, width, true, vb.pp("fc1"))?, fc2: linear(width, width, true, vb.pp("fc2"))?, text_pool, dim })
     }
 
-    /// `silu(MLP(sinusoid(tau)))`, `[B, D]`: the conditioning every adaLN reads.
-    fn forward(&self, tau: &Tensor) -> Result<Tensor> {
-        self.fc2.forward(&self.fc1.forward(&timestep_embedding(tau, self.dim)?)?.silu()?)?.silu()
+    /// `silu(MLP(sinusoid(tau)) [+ W pooled])`, `[B, D]`: the conditioning every adaLN reads.
+    fn forward(&self, tau: &Tensor, pooled: &Tensor) -> Result<Tensor> {
+        let t = self.fc2.forward(&self.fc1.forward(&timestep_embedding(tau, self.dim)?)?.silu()?)?;
+        match &self.text_pool {
+            Some(p) => (t + p.forward(pooled)?)?.silu(),
+            None => t.silu(),
+        }
     }
 }
 
@@ -170,12 +184,13 @@ struct Layer {
 }
 
 /// The instruction side of a request, prepared once: per-layer keys/values
-/// for both branches and the padding bias (`[B, 1, 1, L]`, 0 for real tokens,
-/// -1e9 for padding).
+/// for both branches, the padding bias (`[B, 1, 1, L]`, 0 for real tokens,
+/// -1e9 for padding) and the masked mean of the encoding (`[B, D_txt]`).
 #[derive(Debug, Clone)]
 pub struct TextContext {
     layers: Vec<(Option<KeyValues>, KeyValues)>,
     bias: Tensor,
+    pooled: Tensor,
 }
 
 impl TextContext {
@@ -217,12 +232,13 @@ impl DualBranchTransformer {
     pub fn new(cfg: &DualBranchConfig, vb: VarBuilder) -> Result<Self> {
         cfg.validate().map_err(|e| candle_core::Error::Msg(e.to_string()))?;
         let (hp, wp) = (cfg.latent_height / cfg.patch_size, cfg.latent_width / cfg.patch_size);
+        let pooled = cfg.pooled_text.then_some(cfg.text_dim);
         let world = if cfg.variant.has_world_branch() {
             let vbw = vb.pp("world");
             Some(WorldStem {
                 patch_embed: linear(cfg.patch_dim(), cfg.d_world, true, vbw.pp("patch_embed"))?,
                 pos: GridPositions::new(cfg.num_frames(), hp, wp, cfg.d_world, &vbw)?,
-                time: TimeEmbedding::new(cfg.time_embed_dim, cfg.d_world, vbw.pp("time"))?,
+                time: TimeEmbedding::new(cfg.time_embed_dim, cfg.d_world, pooled, vbw.pp("time"))?,
                 head: OutputHead::new(cfg.d_world, cfg.patch_dim(), vbw.clone())?,
             })
         } else {
@@ -234,7 +250,7 @@ impl DualBranchTransformer {
             history_pos: GridPositions::new(cfg.history_length, hp, wp, cfg.d_act, &vba.pp("history"))?,
             action_embed: linear(cfg.action_dim, cfg.d_act, true, vba.pp("action_embed"))?,
             action_pos: table(cfg.chunk_length, cfg.d_act, "action_pos", &vba)?,
-            time: TimeEmbedding::new(cfg.time_embed_dim, cfg.d_act, vba.pp("time"))?,
+            time: TimeEmbedding::new(cfg.time_embed_dim, cfg.d_act, pooled, vba.pp("time"))?,
             head: OutputHead::new(cfg.d_act, cfg.action_dim, vba.clone())?,
         };
         let mut layers = Vec::with_capacity(cfg.num_layers);
@@ -280,7 +296,11 @@ impl DualBranchTransformer {
     /// `mask`: `[B, L]` f32, 1 for real tokens and 0 for padding.
     pub fn prepare_text(&self, text: &Tensor, mask: &Tensor) -> Result<TextContext> {
         let (b, l) = mask.dims2()?;
-        let bias = ((mask.to_dtype(DType::F32)? - 1.0)? * 1e9)?.reshape((b, 1, 1, l))?;
+        let mask = mask.to_dtype(DType::F32)?;
+        let bias = ((&mask - 1.0)? * 1e9)?.reshape((b, 1, 1, l))?;
+        // Masked mean over real tokens (a row with none pools to zero).
+        let count = mask.sum_keepdim(1)?.clamp(1.0, f64::INFINITY)?;
+        let pooled = text.broadcast_mul(&mask.unsqueeze(2)?)?.sum(1)?.broadcast_div(&count)?;
         let mut layers = Vec::with_capacity(self.layers.len());
         for layer in &self.layers {
             let w = match &layer.world {
@@ -289,7 +309,7 @@ impl DualBranchTransformer {
             };
             layers.push((w, layer.action.text_key_values(text)?));
         }
-        Ok(TextContext { layers, bias })
+        Ok(TextContext { layers, bias, pooled })
     }
 
     /// Embeds the clean history latents `[B, L_h, C, h, w]` for both branches.
@@ -330,7 +350,7 @@ impl DualBranchTransformer {
                 })?;
                 let pos = stem.pos.frames(cfg.history_length, cfg.chunk_length)?;
                 let fut = stem.patch_embed.forward(&patchify(future, cfg.patch_size)?)?.broadcast_add(&pos)?;
-                (Some(Tensor::cat(&[hist, &fut], 1)?), Some(stem.time.forward(tau)?))
+                (Some(Tensor::cat(&[hist, &fut], 1)?), Some(stem.time.forward(tau, &text.pooled)?))
             }
             _ => (None, None),
         };
@@ -338,7 +358,7 @@ impl DualBranchTransformer {
         // Action branch input: [projected clean history ; noised action] tokens.
         let acts = self.action.action_embed.forward(noisy_actions)?.broadcast_add(&self.action.action_pos)?;
         let mut x_a = Tensor::cat(&[&history.action, &acts], 1)?;
-        let t_a = self.action.time.forward(tau)?;
+        let t_a = self.action.time.forward(tau, &text.pooled)?;
 
         for (layer, (text_w, text_a)) in self.layers.iter().zip(&text.layers) {
             let m_a = layer.action.modulation(&t_a)?;
@@ -411,6 +431,15 @@ impl DualBranchConfig {
         n
     }
 
+    /// The pooled-instruction map of one branch's time embedding (0 when off).
+    fn pooled_text_params(&self, width: usize) -> usize {
+        if self.pooled_text {
+            Self::linear_params(self.text_dim, width)
+        } else {
+            0
+        }
+    }
+
     /// Parameters of the world-model branch (stem, head and its half of every layer).
     pub fn world_params(&self) -> usize {
         if !self.variant.has_world_branch() {
@@ -423,6 +452,7 @@ impl DualBranchConfig {
             + (self.num_frames() + hp + wp) * d
             + l(self.time_embed_dim, d)
             + l(d, d)
+            + self.pooled_text_params(d)
             + l(d, 2 * d)
             + l(d, self.patch_dim());
         let layers: usize = (0..self.num_layers)
@@ -445,6 +475,7 @@ impl DualBranchConfig {
             + self.chunk_length * d
             + l(self.time_embed_dim, d)
             + l(d, d)
+            + self.pooled_text_params(d)
             + l(d, 2 * d)
             + l(d, self.action_dim);
         let layers: usize = (0..self.num_layers)

@@ -47,6 +47,7 @@ pub fn tiny_run(data: &Path, root: &Path, steps: u64) -> RunConfig {
         lambda_action: None,
         tau_beta: None,
         action_prediction: None,
+        pooled_text: false,
         halt_after_step: None,
         progress: false,
     }
