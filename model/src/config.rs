@@ -155,6 +155,12 @@ pub struct WorldFlyConfig {
     /// Absent in configs written before 19 Dec: off. Changes the weights.
     #[serde(default)]
     pub pooled_text: bool,
+    /// Condition every adaLN on a linear map of the flattened clean history
+    /// as well (`transformer::DualBranchConfig::history_conditioning`; not
+    /// the paper's). Absent in configs written before 19 Dec: off. Changes
+    /// the weights.
+    #[serde(default)]
+    pub history_conditioning: bool,
     /// Standard deviation of the action noise the sampler starts from
     /// (tau = 1). 1 is the trained prior (the paper's sampler); below 1 is
     /// the "temperature" knob of flow / diffusion policies: samples move
@@ -208,6 +214,7 @@ impl WorldFlyConfig {
             tau_sampling: TauSampling::Uniform,
             action_prediction: ActionPrediction::Velocity,
             pooled_text: false,
+            history_conditioning: false,
             action_noise_scale: 1.0,
             action_normalizer: ActionNormalizer::from_table(),
             text,
@@ -260,6 +267,7 @@ impl WorldFlyConfig {
             tau_sampling: TauSampling::Uniform,
             action_prediction: ActionPrediction::Velocity,
             pooled_text: false,
+            history_conditioning: false,
             action_noise_scale: 1.0,
             action_normalizer: ActionNormalizer::from_table(),
             text,
@@ -306,6 +314,7 @@ impl WorldFlyConfig {
             tau_sampling: TauSampling::Uniform,
             action_prediction: ActionPrediction::Velocity,
             pooled_text: false,
+            history_conditioning: false,
             action_noise_scale: 1.0,
             action_normalizer: ActionNormalizer::from_table(),
             text,
@@ -379,6 +388,7 @@ impl WorldFlyConfig {
             time_embed_dim: self.time_embed_dim,
             action_dim: self.action_dim,
             pooled_text: self.pooled_text,
+            history_conditioning: self.history_conditioning,
         }
     }
 

@@ -19,12 +19,13 @@ fn env_or(name: &str, default: f64) -> f64 {
 }
 const VARIANTS: [Variant; 3] = [Variant::WorldFly, Variant::NoCoupling, Variant::ActionOnly];
 
-/// Every variant, with and without the pooled-instruction adaLN conditioning.
+/// Every variant, without and with each global adaLN conditioning (pooled
+/// instruction, flattened history) and both together.
 fn tiny_configs() -> Vec<WorldFlyConfig> {
     let mut out = Vec::new();
     for variant in VARIANTS {
-        for pooled_text in [false, true] {
-            out.push(WorldFlyConfig { pooled_text, ..WorldFlyConfig::tiny().with_variant(variant) });
+        for (pooled_text, history_conditioning) in [(false, false), (true, false), (false, true), (true, true)] {
+            out.push(WorldFlyConfig { pooled_text, history_conditioning, ..WorldFlyConfig::tiny().with_variant(variant) });
         }
     }
     out
@@ -61,7 +62,7 @@ fn text_batch(cfg: &WorldFlyConfig, b: usize) -> (Tensor, Tensor) {
 #[test]
 fn every_variable_of_every_variant_gets_a_finite_nonzero_gradient() {
     for cfg in tiny_configs() {
-        let variant = format!("{} pooled_text={}", cfg.variant, cfg.pooled_text);
+        let variant = format!("{} pooled_text={} history_conditioning={}", cfg.variant, cfg.pooled_text, cfg.history_conditioning);
         let vm = VarMap::new();
         let vb = seeded_var_builder(&vm, 5, &Device::Cpu);
         let text_encoder = T5TextEncoder::new(&cfg.text, vb.pp("text")).unwrap();
@@ -92,10 +93,12 @@ fn every_variable_of_every_variant_gets_a_finite_nonzero_gradient() {
             }
         }
         assert!(bad.is_empty(), "{variant}: {bad:#?}");
-        // pooled_text adds one map (weight and bias) per branch, which the checks above saw learn.
-        let pools = data.keys().filter(|n| n.contains("text_pool")).count();
+        // Each global conditioning adds one map (weight and bias) per branch, which the checks above saw learn.
         let branches = if cfg.variant.has_world_branch() { 2 } else { 1 };
-        assert_eq!(pools, if cfg.pooled_text { 2 * branches } else { 0 }, "{variant}");
+        for (name, on) in [("text_pool", cfg.pooled_text), ("history_pool", cfg.history_conditioning)] {
+            let maps = data.keys().filter(|n| n.contains(name)).count();
+            assert_eq!(maps, if on { 2 * branches } else { 0 }, "{variant}: {name}");
+        }
         // The analytic parameter count matches the built model.
         let built: usize = data.iter().filter(|(n, _)| n.starts_with("transformer.")).map(|(_, v)| v.elem_count()).sum();
         let db = cfg.dual_branch();
@@ -108,7 +111,7 @@ fn every_variable_of_every_variant_gets_a_finite_nonzero_gradient() {
 #[test]
 fn output_shapes_and_masked_text_padding() {
     for cfg in tiny_configs() {
-        let variant = format!("{} pooled_text={}", cfg.variant, cfg.pooled_text);
+        let variant = format!("{} pooled_text={} history_conditioning={}", cfg.variant, cfg.pooled_text, cfg.history_conditioning);
         let vm = VarMap::new();
         let vb = seeded_var_builder(&vm, 5, &Device::Cpu);
         let model = DualBranchTransformer::new(&cfg.dual_branch(), vb).unwrap();

@@ -67,7 +67,17 @@ def datasets(a):
             vocab.setdefault(w, len(vocab))
     sets = {s: features(*raw[s], vocab) for s in raw}
     mu, sd = sets["train"][0].mean(0), sets["train"][0].std(0) + 1e-3
-    return {s: ((x - mu) / sd, y) for s, (x, y) in sets.items()}
+    # --inputs: which parts the model may read; the others are set to their
+    # training mean (0 after standardising), so they carry no information.
+    frame = raw["train"][1].shape[1]
+    keep = torch.zeros(3 * frame + len(vocab))
+    if a.inputs in ("all", "frames"):
+        keep[: 3 * frame] = 1
+    if a.inputs == "current-frame":
+        keep[2 * frame : 3 * frame] = 1
+    if a.inputs in ("all", "instruction"):
+        keep[3 * frame :] = 1
+    return {s: ((x - mu) / sd * keep, y) for s, (x, y) in sets.items()}
 
 
 # Normalised `cells` targets per primitive (model/src/flow.rs): two-level
@@ -197,6 +207,8 @@ def main():
     ap.add_argument("--beta-a", type=float, default=1.5, help="a of Beta(a, 1) for --tau beta")
     ap.add_argument("--predict", choices=["velocity", "x0"], default="velocity",
                     help="what the MLP outputs: the velocity eps - x0 (the paper's loss) or x0 itself (MSE on x0; sampled through v = (x_tau - x0) / tau)")
+    ap.add_argument("--inputs", choices=["all", "frames", "current-frame", "instruction"], default="all",
+                    help="which inputs the model reads (the others are blanked): all, the 3 history frames, only the newest frame, or only the instruction")
     ap.add_argument("--votes", type=int, default=1, help="also report the most frequent first action of K samples")
     a = ap.parse_args()
     torch.set_num_threads(1)

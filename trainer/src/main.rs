@@ -149,6 +149,14 @@ struct Args {
     /// the server reads it [default: off, the paper's model].
     #[arg(long)]
     pooled_text: bool,
+    /// Add a linear map of the whole flattened history (the L_h clean
+    /// latents) to the same adaLN conditioning: a global view of the
+    /// frames, which shows the motion between them at once (Diffusion
+    /// Policy's FiLM observation conditioning), beside the paper's patch
+    /// tokens. Recorded in config.json and the checkpoints; the server
+    /// reads it [default: off, the paper's model].
+    #[arg(long)]
+    history_conditioning: bool,
     /// Testing aid: stop abruptly after this many updates (no checkpoint, no
     /// model directory), as a kill -9 would.
     #[arg(long, hide = true)]
@@ -198,6 +206,7 @@ fn main() -> anyhow::Result<()> {
         tau_beta: a.tau_beta,
         action_prediction: a.action_prediction,
         pooled_text: a.pooled_text,
+        history_conditioning: a.history_conditioning,
         halt_after_step: a.halt_after_step,
         progress: !a.no_progress,
     };

@@ -131,6 +131,11 @@ pub struct RunConfig {
     /// every checkpoint.
     #[serde(default)]
     pub pooled_text: bool,
+    /// `--history-conditioning`: condition every adaLN on a linear map of
+    /// the flattened history too (`WorldFlyConfig::history_conditioning`).
+    /// Recorded in config.json and in every checkpoint.
+    #[serde(default)]
+    pub history_conditioning: bool,
     /// Test hook simulating `kill -9`: stop right after this many updates,
     /// with no checkpoint and no model directory.
     pub halt_after_step: Option<u64>,
@@ -174,6 +179,9 @@ pub struct TrainState {
     /// Whether the adaLNs read the pooled instruction (checkpoints before 19 Dec: no).
     #[serde(default)]
     pub pooled_text: bool,
+    /// Whether the adaLNs read the flattened history (checkpoints before 19 Dec: no).
+    #[serde(default)]
+    pub history_conditioning: bool,
 }
 
 fn default_lambda_action() -> f64 {
@@ -331,6 +339,7 @@ pub fn run(rc: &RunConfig, device: &Device) -> Result<RunSummary> {
         cfg.action_prediction = p;
     }
     cfg.pooled_text |= rc.pooled_text;
+    cfg.history_conditioning |= rc.history_conditioning;
     cfg.validate()?;
     let CodecConfig::ConvVae(vae_cfg) = cfg.codec.clone() else {
         return Err(TrainerError::config(
@@ -618,6 +627,8 @@ fn train_policy(
             expect("action_prediction", state.action_prediction == cfg.action_prediction, format!("--action-prediction {}", state.action_prediction))?;
             let pooled_flag = if state.pooled_text { "--pooled-text" } else { "no --pooled-text" };
             expect("pooled_text", state.pooled_text == cfg.pooled_text, pooled_flag.into())?;
+            let history_flag = if state.history_conditioning { "--history-conditioning" } else { "no --history-conditioning" };
+            expect("history_conditioning", state.history_conditioning == cfg.history_conditioning, history_flag.into())?;
             load_into_varmap(&policy.varmap, &dir.join("model.safetensors"), device)?;
             let moments = candle_core::safetensors::load(dir.join("optimizer.safetensors"), device)
                 .map_err(|e| TrainerError::corrupt(dir, format!("unreadable optimizer.safetensors: {e}")))?;
@@ -676,6 +687,7 @@ fn train_policy(
             tau_sampling: cfg.tau_sampling,
             action_prediction: cfg.action_prediction,
             pooled_text: cfg.pooled_text,
+            history_conditioning: cfg.history_conditioning,
         };
         checkpoint::write(&ckpt_root, step, rc.keep_checkpoints, |d| {
             mckpt::save_varmaps(&d.join("model.safetensors"), &[&policy.varmap])?;

@@ -263,24 +263,43 @@ fn x0_action_prediction_changes_the_loss_and_is_checked_on_resume() {
 
 #[test]
 fn pooled_text_adds_the_instruction_map_and_is_checked_on_resume() {
+    global_conditioning_is_trained_recorded_and_checked("pooled_text", "text_pool", |rc, on| rc.pooled_text = on, |m| m.config().pooled_text);
+}
+
+#[test]
+fn history_conditioning_adds_the_frames_map_and_is_checked_on_resume() {
+    global_conditioning_is_trained_recorded_and_checked("history_conditioning", "history_pool", |rc, on| rc.history_conditioning = on, |m| {
+        m.config().history_conditioning
+    });
+}
+
+/// A global adaLN conditioning switched on by `set(rc, true)` (config key and
+/// CLI flag `field`, weights `transformer.{world,action}.time.{weights}`)
+/// changes the first update's action loss, is refused when a resume drops
+/// it, and lands in the finished, loadable model directory.
+fn global_conditioning_is_trained_recorded_and_checked(
+    field: &str,
+    weights: &str,
+    set: impl Fn(&mut RunConfig, bool),
+    loaded: impl Fn(&WorldFly) -> bool,
+) {
     let tmp = tempfile::tempdir().expect("tempdir");
     let data = tmp.path().join("data");
     common::make_dataset(&data, 3, 5);
 
-    let (off, on, rc) = first_update_with_and_without(tmp.path(), &data, |rc| rc.pooled_text = true);
-    assert_ne!(off.loss_action, on.loss_action, "--pooled-text must change what conditions the action expert");
+    let (off, on, rc) = first_update_with_and_without(tmp.path(), &data, |rc| set(rc, true));
+    assert_ne!(off.loss_action, on.loss_action, "{field} must change what conditions the action expert");
 
-    // Resuming without it would drop weights mid-run; the finished model
-    // records it, carries one pooled map per branch, and loads for serving.
-    let cfg = refused_with_other_setting_then_finished(&rc, |o| o.pooled_text = false, "--pooled-text");
-    assert_eq!(cfg["pooled_text"], true);
-    let weights = candle_core::safetensors::load(rc.out.join("model.safetensors"), &Device::Cpu).expect("weights");
+    let flag = format!("--{}", field.replace('_', "-"));
+    let cfg = refused_with_other_setting_then_finished(&rc, |o| set(o, false), &flag);
+    assert_eq!(cfg[field], true);
+    let tensors = candle_core::safetensors::load(rc.out.join("model.safetensors"), &Device::Cpu).expect("weights");
     for branch in ["world", "action"] {
-        let name = format!("transformer.{branch}.time.text_pool.weight");
-        assert!(weights.contains_key(&name), "{name} missing from the model directory");
+        let name = format!("transformer.{branch}.time.{weights}.weight");
+        assert!(tensors.contains_key(&name), "{name} missing from the model directory");
     }
-    let model = WorldFly::load(&rc.out, &Device::Cpu).expect("WorldFly::load of the pooled-text directory");
-    assert!(model.config().pooled_text, "the server's loader reads pooled_text");
+    let model = WorldFly::load(&rc.out, &Device::Cpu).expect("WorldFly::load");
+    assert!(loaded(&model), "the server's loader reads {field}");
 }
 
 #[test]

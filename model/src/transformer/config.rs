@@ -99,6 +99,11 @@ pub struct DualBranchConfig {
     /// add their pooled text vector the same way). Off in the paper, which
     /// reads the instruction only through cross-attention.
     pub pooled_text: bool,
+    /// Add a linear map of the whole clean history (all L_h latents,
+    /// flattened) to the same adaLN conditioning of both branches: a global
+    /// view of the frames next to their patch tokens, like Diffusion
+    /// Policy's FiLM conditioning on the observation. Off in the paper.
+    pub history_conditioning: bool,
 }
 
 impl DualBranchConfig {

@@ -18,7 +18,11 @@
 //!   paper's), a linear map of the instruction encoding's masked mean is
 //!   added before the final SiLU, so every adaLN also reads the whole
 //!   instruction (SD3 / FLUX condition on a pooled text vector the same way);
-//!   cross-attention is unchanged.
+//!   cross-attention is unchanged. With `history_conditioning` (not the
+//!   paper's either), a linear map of the whole flattened clean history is
+//!   added the same way: a global view of the frames, which shows the
+//!   motion between them at once (Diffusion Policy conditions its denoiser
+//!   on the observation through FiLM); the patch tokens are unchanged.
 //! * **Layers**: `num_layers` layers; layer i (1-based) with i % N == 0 is a
 //!   Dual-Branch Coupling Block (see [`blocks`]), the others are Instruction
 //!   Attention Blocks. The `no-coupling` variant builds the coupling layers
@@ -100,32 +104,43 @@ impl GridPositions {
     }
 }
 
-/// tau embedding MLP of one branch, optionally joined by the pooled instruction.
+/// tau embedding MLP of one branch, optionally joined by the pooled
+/// instruction and the flattened history.
 #[derive(Debug, Clone)]
 struct TimeEmbedding {
     fc1: Linear,
     fc2: Linear,
     /// `text_dim -> width` map of the pooled instruction (`pooled_text`).
     text_pool: Option<Linear>,
+    /// `L_h C h w -> width` map of the flattened history (`history_conditioning`).
+    history_pool: Option<Linear>,
     dim: usize,
 }
 
 impl TimeEmbedding {
-    fn new(dim: usize, width: usize, pooled_text_dim: Option<usize>, vb: VarBuilder) -> Result<Self> {
-        let text_pool = match pooled_text_dim {
-            Some(t) => Some(linear(t, width, true, vb.pp("text_pool"))?),
-            None => None,
-        };
-        Ok(Self { fc1: linear(dim, width, true, vb.pp("fc1"))?, fc2: linear(width, width, true, vb.pp("fc2"))?, text_pool, dim })
+    fn new(cfg: &DualBranchConfig, width: usize, vb: VarBuilder) -> Result<Self> {
+        let optional = |on: bool, from: usize, name: &str| if on { linear(from, width, true, vb.pp(name)).map(Some) } else { Ok(None) };
+        let history = cfg.history_length * cfg.latent_channels * cfg.latent_height * cfg.latent_width;
+        Ok(Self {
+            fc1: linear(cfg.time_embed_dim, width, true, vb.pp("fc1"))?,
+            fc2: linear(width, width, true, vb.pp("fc2"))?,
+            text_pool: optional(cfg.pooled_text, cfg.text_dim, "text_pool")?,
+            history_pool: optional(cfg.history_conditioning, history, "history_pool")?,
+            dim: cfg.time_embed_dim,
+        })
     }
 
-    /// `silu(MLP(sinusoid(tau)) [+ W pooled])`, `[B, D]`: the conditioning every adaLN reads.
-    fn forward(&self, tau: &Tensor, pooled: &Tensor) -> Result<Tensor> {
-        let t = self.fc2.forward(&self.fc1.forward(&timestep_embedding(tau, self.dim)?)?.silu()?)?;
-        match &self.text_pool {
-            Some(p) => (t + p.forward(pooled)?)?.silu(),
-            None => t.silu(),
+    /// `silu(MLP(sinusoid(tau)) [+ W_t pooled_text] [+ W_h flat_history])`,
+    /// `[B, D]`: the conditioning every adaLN reads.
+    fn forward(&self, tau: &Tensor, pooled_text: &Tensor, flat_history: &Tensor) -> Result<Tensor> {
+        let mut t = self.fc2.forward(&self.fc1.forward(&timestep_embedding(tau, self.dim)?)?.silu()?)?;
+        if let Some(p) = &self.text_pool {
+            t = (t + p.forward(pooled_text)?)?;
         }
+        if let Some(p) = &self.history_pool {
+            t = (t + p.forward(flat_history)?)?;
+        }
+        t.silu()
     }
 }
 
@@ -200,11 +215,13 @@ impl TextContext {
     }
 }
 
-/// The clean history, embedded once per request: `[B, L_h * T, D]` per branch.
+/// The clean history, embedded once per request: `[B, L_h * T, D]` per
+/// branch, and flattened (`[B, L_h C h w]`) for `history_conditioning`.
 #[derive(Debug, Clone)]
 pub struct HistoryContext {
     world: Option<Tensor>,
     action: Tensor,
+    flat: Tensor,
 }
 
 /// Velocities predicted by one forward pass.
@@ -232,13 +249,12 @@ impl DualBranchTransformer {
     pub fn new(cfg: &DualBranchConfig, vb: VarBuilder) -> Result<Self> {
         cfg.validate().map_err(|e| candle_core::Error::Msg(e.to_string()))?;
         let (hp, wp) = (cfg.latent_height / cfg.patch_size, cfg.latent_width / cfg.patch_size);
-        let pooled = cfg.pooled_text.then_some(cfg.text_dim);
         let world = if cfg.variant.has_world_branch() {
             let vbw = vb.pp("world");
             Some(WorldStem {
                 patch_embed: linear(cfg.patch_dim(), cfg.d_world, true, vbw.pp("patch_embed"))?,
                 pos: GridPositions::new(cfg.num_frames(), hp, wp, cfg.d_world, &vbw)?,
-                time: TimeEmbedding::new(cfg.time_embed_dim, cfg.d_world, pooled, vbw.pp("time"))?,
+                time: TimeEmbedding::new(cfg, cfg.d_world, vbw.pp("time"))?,
                 head: OutputHead::new(cfg.d_world, cfg.patch_dim(), vbw.clone())?,
             })
         } else {
@@ -250,7 +266,7 @@ impl DualBranchTransformer {
             history_pos: GridPositions::new(cfg.history_length, hp, wp, cfg.d_act, &vba.pp("history"))?,
             action_embed: linear(cfg.action_dim, cfg.d_act, true, vba.pp("action_embed"))?,
             action_pos: table(cfg.chunk_length, cfg.d_act, "action_pos", &vba)?,
-            time: TimeEmbedding::new(cfg.time_embed_dim, cfg.d_act, pooled, vba.pp("time"))?,
+            time: TimeEmbedding::new(cfg, cfg.d_act, vba.pp("time"))?,
             head: OutputHead::new(cfg.d_act, cfg.action_dim, vba.clone())?,
         };
         let mut layers = Vec::with_capacity(cfg.num_layers);
@@ -325,7 +341,7 @@ impl DualBranchTransformer {
         };
         let pos = self.action.history_pos.frames(0, cfg.history_length)?;
         let action = self.action.history_embed.forward(&patches)?.broadcast_add(&pos)?;
-        Ok(HistoryContext { world, action })
+        Ok(HistoryContext { world, action, flat: history.flatten_from(1)? })
     }
 
     /// One denoiser evaluation. `noisy_future`: `[B, K, C, h, w]` (required
@@ -350,7 +366,7 @@ impl DualBranchTransformer {
                 })?;
                 let pos = stem.pos.frames(cfg.history_length, cfg.chunk_length)?;
                 let fut = stem.patch_embed.forward(&patchify(future, cfg.patch_size)?)?.broadcast_add(&pos)?;
-                (Some(Tensor::cat(&[hist, &fut], 1)?), Some(stem.time.forward(tau, &text.pooled)?))
+                (Some(Tensor::cat(&[hist, &fut], 1)?), Some(stem.time.forward(tau, &text.pooled, &history.flat)?))
             }
             _ => (None, None),
         };
@@ -358,7 +374,7 @@ impl DualBranchTransformer {
         // Action branch input: [projected clean history ; noised action] tokens.
         let acts = self.action.action_embed.forward(noisy_actions)?.broadcast_add(&self.action.action_pos)?;
         let mut x_a = Tensor::cat(&[&history.action, &acts], 1)?;
-        let t_a = self.action.time.forward(tau, &text.pooled)?;
+        let t_a = self.action.time.forward(tau, &text.pooled, &history.flat)?;
 
         for (layer, (text_w, text_a)) in self.layers.iter().zip(&text.layers) {
             let m_a = layer.action.modulation(&t_a)?;
@@ -431,13 +447,12 @@ impl DualBranchConfig {
         n
     }
 
-    /// The pooled-instruction map of one branch's time embedding (0 when off).
-    fn pooled_text_params(&self, width: usize) -> usize {
-        if self.pooled_text {
-            Self::linear_params(self.text_dim, width)
-        } else {
-            0
-        }
+    /// The pooled-instruction and flattened-history maps of one branch's
+    /// time embedding (0 when off).
+    fn global_conditioning_params(&self, width: usize) -> usize {
+        let history = self.history_length * self.latent_channels * self.latent_height * self.latent_width;
+        let l = Self::linear_params;
+        (if self.pooled_text { l(self.text_dim, width) } else { 0 }) + (if self.history_conditioning { l(history, width) } else { 0 })
     }
 
     /// Parameters of the world-model branch (stem, head and its half of every layer).
@@ -452,7 +467,7 @@ impl DualBranchConfig {
             + (self.num_frames() + hp + wp) * d
             + l(self.time_embed_dim, d)
             + l(d, d)
-            + self.pooled_text_params(d)
+            + self.global_conditioning_params(d)
             + l(d, 2 * d)
             + l(d, self.patch_dim());
         let layers: usize = (0..self.num_layers)
@@ -475,7 +490,7 @@ impl DualBranchConfig {
             + self.chunk_length * d
             + l(self.time_embed_dim, d)
             + l(d, d)
-            + self.pooled_text_params(d)
+            + self.global_conditioning_params(d)
             + l(d, 2 * d)
             + l(d, self.action_dim);
         let layers: usize = (0..self.num_layers)

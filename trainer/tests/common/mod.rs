@@ -48,6 +48,7 @@ pub fn tiny_run(data: &Path, root: &Path, steps: u64) -> RunConfig {
         tau_beta: None,
         action_prediction: None,
         pooled_text: false,
+        history_conditioning: false,
         halt_after_step: None,
         progress: false,
     }
