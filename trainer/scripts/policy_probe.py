@@ -19,6 +19,8 @@ bag of words):
     pip install torch numpy safetensors
     python3 trainer/scripts/policy_probe.py classify --data data --work models/work-long
     python3 trainer/scripts/policy_probe.py flow --data data --work models/work-long --epochs 15
+    # which input carries the action: blank the others (their training mean)
+    python3 trainer/scripts/policy_probe.py classify --data data --work models/work-long --epochs 1 --inputs frames
 
 Seeded (torch.manual_seed(0), one thread); figures in trainer/README.md.
 """
