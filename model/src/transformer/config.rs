@@ -112,6 +112,12 @@ impl DualBranchConfig {
         (self.latent_height / self.patch_size) * (self.latent_width / self.patch_size)
     }
 
+    /// Numbers in the flattened clean history (L_h C h w), the input of
+    /// `history_conditioning`.
+    pub fn flat_history_len(&self) -> usize {
+        self.history_length * self.latent_channels * self.latent_height * self.latent_width
+    }
+
     /// Frames in the world branch (history + future).
     pub fn num_frames(&self) -> usize {
         self.history_length + self.chunk_length

@@ -120,12 +120,11 @@ struct TimeEmbedding {
 impl TimeEmbedding {
     fn new(cfg: &DualBranchConfig, width: usize, vb: VarBuilder) -> Result<Self> {
         let optional = |on: bool, from: usize, name: &str| if on { linear(from, width, true, vb.pp(name)).map(Some) } else { Ok(None) };
-        let history = cfg.history_length * cfg.latent_channels * cfg.latent_height * cfg.latent_width;
         Ok(Self {
             fc1: linear(cfg.time_embed_dim, width, true, vb.pp("fc1"))?,
             fc2: linear(width, width, true, vb.pp("fc2"))?,
             text_pool: optional(cfg.pooled_text, cfg.text_dim, "text_pool")?,
-            history_pool: optional(cfg.history_conditioning, history, "history_pool")?,
+            history_pool: optional(cfg.history_conditioning, cfg.flat_history_len(), "history_pool")?,
             dim: cfg.time_embed_dim,
         })
     }
@@ -450,9 +449,9 @@ impl DualBranchConfig {
     /// The pooled-instruction and flattened-history maps of one branch's
     /// time embedding (0 when off).
     fn global_conditioning_params(&self, width: usize) -> usize {
-        let history = self.history_length * self.latent_channels * self.latent_height * self.latent_width;
         let l = Self::linear_params;
-        (if self.pooled_text { l(self.text_dim, width) } else { 0 }) + (if self.history_conditioning { l(history, width) } else { 0 })
+        (if self.pooled_text { l(self.text_dim, width) } else { 0 })
+            + (if self.history_conditioning { l(self.flat_history_len(), width) } else { 0 })
     }
 
     /// Parameters of the world-model branch (stem, head and its half of every layer).
