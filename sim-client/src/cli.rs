@@ -47,6 +47,10 @@ enum Command {
     /// Regenerate the report folder (maps, chart, report.md) of a finished run
     /// from its episodes.jsonl and summary.json.
     Report(ReportArgs),
+    /// Takeover episodes for DAgger-style training: roll the served policy out
+    /// on train episodes, fork the A* expert from the poses it visited, and
+    /// export the result as a dataset (`trainer --extra-data DIR`).
+    Takeover(TakeoverArgs),
 }
 
 #[derive(Copy, Clone, Debug, PartialEq, Eq, ValueEnum)]
@@ -237,6 +241,35 @@ struct ReportArgs {
 }
 
 #[derive(Args, Debug)]
+struct TakeoverArgs {
+    /// Output dataset (DIR/train.json, DIR/images/); the policy's rollouts are
+    /// recorded in DIR/rollouts/ and resumed from there.
+    #[arg(long, value_name = "DIR")]
+    out: PathBuf,
+    /// Roll out the first N train episodes (those `datagen --split train
+    /// --episodes N` exports). Default: the whole split.
+    #[arg(long)]
+    episodes: Option<usize>,
+    /// Takeover episodes per rollout: its last pose and FORKS - 1 other
+    /// visited steps (seeded).
+    #[arg(long, default_value_t = 2)]
+    forks: usize,
+    #[arg(long, default_value_t = CANONICAL_SEED)]
+    seed: u64,
+    /// Mixed into the seed of every Plan (as in the evaluation) and of the fork choice.
+    #[arg(long, default_value_t = 0)]
+    policy_seed: u64,
+    /// Step cap per rollout.
+    #[arg(long, default_value_t = DEFAULT_MAX_STEPS)]
+    max_steps: usize,
+    /// Frame size in pixels (square).
+    #[arg(long, default_value_t = 224)]
+    size: u32,
+    #[command(flatten)]
+    server: ServerPolicyArgs,
+}
+
+#[derive(Args, Debug)]
 struct BenchArgs {
     /// Frames to render in the timed loop.
     #[arg(long, default_value_t = 500)]
@@ -265,6 +298,7 @@ where
         Some(Command::Stats(a)) => stats(a),
         Some(Command::Bench(a)) => bench(a),
         Some(Command::Report(a)) => report(a),
+        Some(Command::Takeover(a)) => takeover(a),
     }
 }
 
@@ -359,7 +393,7 @@ fn evaluate(args: EvalArgs) -> Result<()> {
         bar.set_message(if resumed > 0 { format!("SR {sr:.1}% of {new} new") } else { format!("SR {sr:.1}%") });
     };
     let summary = if args.policy == PolicyKind::Server {
-        evaluate_remote(&args, &bench, split, &episodes, &bar, &progress)?
+        evaluate_remote(&RemoteRun::of_eval(&args), &bench, split, &episodes, &bar, &progress)?
     } else {
         let mut policy: Box<dyn Policy> = if args.policy == PolicyKind::Expert {
             Box::new(ExpertPolicy::default())
@@ -428,8 +462,34 @@ fn map_cameras(bench: &Benchmark) -> Vec<(String, MapCamera)> {
 
 /// `--policy server`: check the servers' Info, then evaluate with
 /// `--concurrency` episodes in flight (see [`crate::wire_eval`]).
+/// What [`evaluate_remote`] needs from the command line (the evaluation's
+/// flags, or `takeover`'s for its rollouts).
+struct RemoteRun<'a> {
+    server: &'a ServerPolicyArgs,
+    config: EvalConfig,
+    seed: u64,
+    policy_seed: u64,
+    out: Option<&'a std::path::Path>,
+    resume: bool,
+    save_frames: bool,
+}
+
+impl<'a> RemoteRun<'a> {
+    fn of_eval(args: &'a EvalArgs) -> Self {
+        RemoteRun {
+            server: &args.server,
+            config: EvalConfig { max_steps: args.max_steps, success_radius: args.success_radius },
+            seed: args.seed,
+            policy_seed: args.policy_seed,
+            out: args.out.as_deref(),
+            resume: args.resume,
+            save_frames: args.save_frames,
+        }
+    }
+}
+
 fn evaluate_remote(
-    args: &EvalArgs,
+    args: &RemoteRun<'_>,
     bench: &Benchmark,
     split: Split,
     episodes: &[Episode],
@@ -438,7 +498,7 @@ fn evaluate_remote(
 ) -> Result<crate::metrics::Summary> {
     use crate::remote::{RetryPolicy, ServerPool};
     use crate::wire_eval::{check_servers, run_split_remote, WireRun, WireSettings};
-    let a = &args.server;
+    let a = args.server;
     if a.concurrency == 0 {
         bail!("--concurrency must be at least 1");
     }
@@ -461,7 +521,7 @@ fn evaluate_remote(
         None
     };
     let settings = WireSettings {
-        config: EvalConfig { max_steps: args.max_steps, success_radius: args.success_radius },
+        config: args.config,
         concurrency: a.concurrency,
         seed: crate::episodes::stream_seed(args.seed, 0x7365_7276, args.policy_seed), // "serv"
         denoising_steps: a.denoising_steps,
@@ -496,11 +556,11 @@ fn evaluate_remote(
         Some((ctx.kinematics(), cam))
     };
     let policy = format!("server:{}", model.model_id);
-    let frames_dir = args.out.as_ref().filter(|_| args.save_frames).map(|d| d.join(crate::frames_out::FRAMES_DIR));
+    let frames_dir = args.out.filter(|_| args.save_frames).map(|d| d.join(crate::frames_out::FRAMES_DIR));
     let run = WireRun {
         split: split.name(),
         policy: &policy,
-        out_dir: args.out.as_deref(),
+        out_dir: args.out,
         resume: args.resume,
         progress: Some(progress),
         save_frames: frames_dir.as_deref(),
@@ -534,6 +594,83 @@ fn datagen(args: DatagenArgs) -> Result<()> {
         t.elapsed().as_secs_f64(),
         index.display()
     );
+    Ok(())
+}
+
+/// `sim-client takeover`: rollouts over the wire, then the expert's forks
+/// (see [`crate::takeover`]), exported like `datagen`.
+fn takeover(args: TakeoverArgs) -> Result<()> {
+    if args.forks == 0 {
+        bail!("--forks must be at least 1");
+    }
+    if args.max_steps == 0 {
+        bail!("--max-steps must be at least 1");
+    }
+    let bench = load_benchmark()?;
+    let episodes = split_episodes(&bench, Split::Train, args.seed, args.episodes)?;
+    let rollouts = args.out.join("rollouts");
+    let bar = ProgressBar::new(episodes.len() as u64);
+    bar.set_style(
+        ProgressStyle::with_template("{bar:40} {pos}/{len} rollouts  [{elapsed_precise} < {eta}]").unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let progress = |done: usize, _total: usize, _r: &crate::metrics::EpisodeRecord| bar.set_position(done as u64);
+    let run = RemoteRun {
+        server: &args.server,
+        config: EvalConfig { max_steps: args.max_steps, success_radius: DEFAULT_SUCCESS_RADIUS },
+        seed: args.seed,
+        policy_seed: args.policy_seed,
+        out: Some(&rollouts),
+        resume: true,
+        save_frames: false,
+    };
+    let summary = evaluate_remote(&run, &bench, Split::Train, &episodes, &bar, &progress)?;
+    bar.finish_and_clear();
+    println!("rollouts on the train split (recorded in {}):\n{}", rollouts.display(), summary.table());
+
+    let records = crate::eval::read_records(&rollouts.join("episodes.jsonl"))?;
+    let by_id: std::collections::HashMap<&str, &Episode> = episodes.iter().map(|e| (e.id.as_str(), e)).collect();
+    let fork_seed = crate::episodes::stream_seed(args.seed, 0x666f_726b, args.policy_seed); // "fork"
+    let (mut made, mut expert_from, mut unplanned, mut agreed, mut known) = (Vec::new(), Vec::new(), 0usize, 0usize, 0usize);
+    for r in &records {
+        let Some(episode) = by_id.get(r.id.as_str()) else { continue };
+        let ctx = bench.context(&episode.map).with_context(|| format!("episode {}: no map {}", episode.id, episode.map))?;
+        let (forks, failed) = crate::takeover::takeovers(ctx, &bench.expert, episode, r, args.forks, fork_seed)?;
+        unplanned += failed.len();
+        for t in forks {
+            if let Some(a) = t.policy_agreed {
+                known += 1;
+                agreed += usize::from(a);
+            }
+            expert_from.push(t.expert_from);
+            made.push(t.episode);
+        }
+    }
+    // Episode order, whatever order the rollouts finished in.
+    let mut order: Vec<usize> = (0..made.len()).collect();
+    order.sort_by(|&a, &b| made[a].id.cmp(&made[b].id));
+    let made: Vec<Episode> = order.iter().map(|&i| made[i].clone()).collect();
+    let expert_from: Vec<usize> = order.iter().map(|&i| expert_from[i]).collect();
+    let camera = CameraParams { width: args.size, height: args.size, ..CameraParams::default() };
+    let t = Instant::now();
+    let bar = ProgressBar::new(made.len() as u64);
+    let index = crate::datagen::export_from(&bench, Split::Train, &made, &expert_from, &args.out, &camera, &|| bar.inc(1))?;
+    bar.finish_and_clear();
+    let frames: usize = made.iter().map(|e| e.expert_actions.len()).sum();
+    let samples: usize = made.iter().zip(&expert_from).map(|(e, k)| e.expert_actions.len() - k).sum();
+    println!(
+        "wrote {} takeover episodes ({} frames, {} training samples) from {} rollouts to {} in {:.1} s (index {}); {} forks without an expert route skipped",
+        made.len(),
+        frames,
+        samples,
+        records.len(),
+        args.out.display(),
+        t.elapsed().as_secs_f64(),
+        index.display(),
+        unplanned
+    );
+    if known > 0 {
+        println!("the policy's action at the fork was the expert's at {agreed} of {known} forks ({:.1} %)", 100.0 * agreed as f64 / known as f64);
+    }
     Ok(())
 }
 

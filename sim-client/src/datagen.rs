@@ -6,7 +6,10 @@
 //!   `DIR`), `gpt_instruction`, `action` (primitive indices, the final Stop
 //!   included), `index_list` (frame ids as strings, `"0"`, `"1"`, ...), `pos`
 //!   (`[x, y, z]` per step) and `yaw` (radians per step), plus ours: `id`, `map`,
-//!   `intersection`, `split`, `goal`, `expert_length`, `start_yaw`.
+//!   `intersection`, `split`, `goal`, `expert_length`, `start_yaw`, and for
+//!   takeover episodes (`sim-client takeover`) `expert_from`: the first step
+//!   whose action is the expert's (the steps before it are the policy's
+//!   flight, history for the trainer but not samples).
 //! - `DIR/images/{id}/{k:03}.png`: the 224x224 first-person frame observed
 //!   before action `k` (so frame `k` pairs with `action[k]`, `pos[k]`, `yaw[k]`).
 //!
@@ -37,6 +40,14 @@ pub struct OpenFlyEpisode {
     pub split: Split,
     pub goal: [f64; 3],
     pub expert_length: f64,
+    /// Takeover episodes: index of the first expert action (absent: 0, the
+    /// whole episode is the expert's).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub expert_from: usize,
+}
+
+fn is_zero(v: &usize) -> bool {
+    *v == 0
 }
 
 impl OpenFlyEpisode {
@@ -55,6 +66,7 @@ impl OpenFlyEpisode {
             split: e.split,
             goal: e.goal,
             expert_length: e.expert_length,
+            expert_from: 0,
         }
     }
 }
@@ -81,6 +93,19 @@ pub fn export(
     camera: &CameraParams,
     on_episode: &(dyn Fn() + Sync),
 ) -> Result<PathBuf, DatagenError> {
+    export_from(bench, split, episodes, &vec![0; episodes.len()], dir, camera, on_episode)
+}
+
+/// [`export`] with each episode's `expert_from` (takeover episodes).
+pub fn export_from(
+    bench: &Benchmark,
+    split: Split,
+    episodes: &[Episode],
+    expert_from: &[usize],
+    dir: &Path,
+    camera: &CameraParams,
+    on_episode: &(dyn Fn() + Sync),
+) -> Result<PathBuf, DatagenError> {
     let io = |path: &Path| {
         let path = path.to_path_buf();
         move |source| DatagenError::Io { path: path.clone(), source }
@@ -93,7 +118,11 @@ pub fn export(
             renderers.push((ctx.map.name.clone(), Renderer::new(&ctx.map)));
         }
     }
-    let entries: Vec<OpenFlyEpisode> = episodes.iter().map(OpenFlyEpisode::from_episode).collect();
+    let entries: Vec<OpenFlyEpisode> = episodes
+        .iter()
+        .zip(expert_from.iter().chain(std::iter::repeat(&0)))
+        .map(|(e, &k)| OpenFlyEpisode { expert_from: k, ..OpenFlyEpisode::from_episode(e) })
+        .collect();
     entries.par_iter().zip(episodes.par_iter()).try_for_each(|(entry, e)| -> Result<(), DatagenError> {
         let renderer = renderers
             .iter()
@@ -111,9 +140,13 @@ pub fn export(
         on_episode();
         Ok(())
     })?;
+    // The index last, through a temporary file: a directory with an index
+    // is complete.
     let index = dir.join(format!("{}.json", split.name()));
     let text = serde_json::to_string(&entries).map_err(|source| DatagenError::Json { path: index.clone(), source })?;
-    std::fs::write(&index, text).map_err(io(&index))?;
+    let tmp = dir.join(format!(".{}.json.tmp", split.name()));
+    std::fs::write(&tmp, text).map_err(io(&tmp))?;
+    std::fs::rename(&tmp, &index).map_err(io(&index))?;
     Ok(index)
 }
 

@@ -166,6 +166,7 @@ impl<'a> EpisodeRunner<'a> {
             self.config.success_radius,
         )
         .with_ndtw(&reference, self.config.success_radius)
+        .with_yaws(self.yaws.clone())
     }
 }
 

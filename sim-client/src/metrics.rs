@@ -160,6 +160,11 @@ pub struct EpisodeRecord {
     pub goal: [f64; 3],
     /// Visited collision-free positions, the start first.
     pub positions: Vec<[f64; 3]>,
+    /// Yaw (radians) at each of `positions`, so the visited poses can be
+    /// replayed (`sim-client takeover` forks the expert from them). Absent
+    /// in files written before 19 Dec.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub yaws: Vec<f64>,
     /// nDTW against the expert's path, when the reference was given.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub ndtw: Option<f64>,
@@ -243,9 +248,17 @@ impl EpisodeRecord {
             ended_by,
             goal,
             positions,
+            yaws: Vec::new(),
             ndtw: None,
             imagination: None,
         }
+    }
+
+    /// Add the yaw of every visited position (same length as `positions`).
+    pub fn with_yaws(mut self, yaws: Vec<f64>) -> Self {
+        debug_assert_eq!(yaws.len(), self.positions.len());
+        self.yaws = yaws;
+        self
     }
 
     /// Add nDTW against the expert's positions.

@@ -57,6 +57,16 @@ impl LatentStore {
         self.data.is_empty()
     }
 
+    /// Append `other`'s frames (the store of a dataset joined with
+    /// `Dataset::append`).
+    pub fn append(&mut self, other: LatentStore) -> Result<()> {
+        if other.shape != self.shape {
+            return Err(TrainerError::Run(format!("latent shapes differ: {:?} and {:?} (caches of different VAEs)", self.shape, other.shape)));
+        }
+        self.data.extend(other.data);
+        Ok(())
+    }
+
     /// `[B, F, C, h, w]` of the given frames (`frames[b]` has F entries).
     pub fn gather(&self, frames: &[Vec<usize>], device: &Device) -> Result<Tensor> {
         let b = frames.len();

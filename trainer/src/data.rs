@@ -14,7 +14,14 @@
 //! frame repeated before the episode starts), the K future frames
 //! `o_{t+1} .. o_{t+K}` (the last frame repeated past the end) and the K
 //! expert actions `a_t .. a_{t+K-1}` (Stop past the end). One sample per
-//! action step.
+//! action step, from the episode's `expert_from` on (takeover episodes of
+//! `sim-client takeover`: the steps before it are the policy's own flight,
+//! which the first samples see as history but which are not the expert's
+//! actions; absent: 0).
+//!
+//! **Several directories.** [`Dataset::append`] joins datasets (the
+//! trainer's `--data` and each `--extra-data`): episodes and frames are
+//! numbered on, the fingerprint covers both.
 //!
 //! **Order.** [`BatchSampler`] walks the samples epoch by epoch, each epoch a
 //! permutation drawn from `(seed, epoch)`, so the batch of step k is a pure
@@ -50,6 +57,9 @@ pub struct Episode {
     pub frames: Vec<PathBuf>,
     /// Index of `frames[0]` in the dataset-wide frame numbering.
     pub first_frame: usize,
+    /// `expert_from`: the first step that is a training sample (0 except in
+    /// takeover episodes).
+    pub sample_from: usize,
 }
 
 impl Episode {
@@ -267,6 +277,14 @@ impl Dataset {
                 .enumerate()
                 .map(|(k, a)| parse_action(a).ok_or_else(|| TrainerError::dataset(&index_file, format!("{what}: action {k} ({a}) is not a primitive"))))
                 .collect::<Result<Vec<_>>>()?;
+            let sample_from = match rec.get("expert_from") {
+                None => 0,
+                Some(v) => v
+                    .as_u64()
+                    .map(|k| k as usize)
+                    .filter(|&k| k < actions.len())
+                    .ok_or_else(|| TrainerError::dataset(&index_file, format!("{what}: expert_from {v} is not a step of its {} actions", actions.len())))?,
+            };
             let frames = resolve_frames(root, rec, &what)?;
             if frames.is_empty() {
                 return Err(TrainerError::dataset(&index_file, format!("{what}: no frames")));
@@ -281,19 +299,35 @@ impl Dataset {
                 hasher.update(f.strip_prefix(root).unwrap_or(f).to_string_lossy().as_bytes());
                 hasher.update(len.to_le_bytes());
             }
-            episodes.push(Episode { id, instruction, actions, first_frame: total_frames, frames });
+            episodes.push(Episode { id, instruction, actions, first_frame: total_frames, frames, sample_from });
             total_frames += episodes.last().map(|e| e.frames.len()).unwrap_or(0);
         }
         Ok(Self { root: root.to_path_buf(), index_file, episodes, total_frames, fingerprint: hex::encode(hasher.finalize()) })
     }
 
-    /// Every sample: one per action step of every episode, in episode order.
+    /// Every sample: one per action step of every episode from its
+    /// `expert_from` on, in episode order.
     pub fn samples(&self) -> Vec<SampleRef> {
         self.episodes
             .iter()
             .enumerate()
-            .flat_map(|(e, ep)| (0..ep.actions.len()).map(move |t| SampleRef { episode: e as u32, t: t as u32 }))
+            .flat_map(|(e, ep)| (ep.sample_from..ep.actions.len()).map(move |t| SampleRef { episode: e as u32, t: t as u32 }))
             .collect()
+    }
+
+    /// Join `other` after this dataset: its episodes and frames are numbered
+    /// on, and the fingerprint becomes that of both (in this order).
+    pub fn append(&mut self, other: Dataset) {
+        let offset = self.total_frames;
+        self.episodes.extend(other.episodes.into_iter().map(|mut e| {
+            e.first_frame += offset;
+            e
+        }));
+        self.total_frames += other.total_frames;
+        let mut h = Sha256::new();
+        h.update(self.fingerprint.as_bytes());
+        h.update(other.fingerprint.as_bytes());
+        self.fingerprint = hex::encode(h.finalize());
     }
 
     /// The frame file with dataset-wide index `frame`.
@@ -419,6 +453,7 @@ mod tests {
             actions: actions.to_vec(),
             frames: (0..frames).map(|i| PathBuf::from(format!("{i}.png"))).collect(),
             first_frame: 100,
+            sample_from: 0,
         }
     }
 

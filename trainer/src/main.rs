@@ -27,6 +27,12 @@ struct Args {
     /// Training dataset directory (`sim-client datagen --split train --out DIR`).
     #[arg(long, env = "WORLDFLY_DATA")]
     data: PathBuf,
+    /// More training data, trained on together with --data (repeatable):
+    /// e.g. takeover episodes (`sim-client takeover --out DIR`), whose
+    /// samples start where the expert took over. The tokenizer and the VAE
+    /// are fitted on --data alone.
+    #[arg(long, value_name = "DIR")]
+    extra_data: Vec<PathBuf>,
     /// Model preset: tiny (tests), small (bundled default, CPU-sized), paper.
     #[arg(long, default_value = "small", value_parser = ["tiny", "small", "paper"])]
     preset: String,
@@ -177,6 +183,7 @@ fn main() -> anyhow::Result<()> {
     let rc = RunConfig {
         work_dir: a.work_dir.clone().unwrap_or_else(|| pipeline::default_work_dir(&a.out)),
         data: a.data,
+        extra_data: a.extra_data,
         preset: a.preset,
         variant,
         out: a.out,

@@ -72,6 +72,12 @@ impl PresetDefaults {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct RunConfig {
     pub data: PathBuf,
+    /// `--extra-data`: more datasets trained on together with `data` (e.g.
+    /// takeover episodes of `sim-client takeover`), each with its own latent
+    /// cache (`<work>/latents/extra-<i>`). The tokenizer and the VAE come
+    /// from `data` alone; the checkpoints' dataset fingerprint covers all.
+    #[serde(default)]
+    pub extra_data: Vec<PathBuf>,
     pub preset: String,
     pub variant: Variant,
     pub out: PathBuf,
@@ -280,6 +286,16 @@ pub(crate) struct Prepared {
     pub(crate) tokens: Vec<worldfly_model::text::TokenizedInstruction>,
 }
 
+impl Prepared {
+    /// Train on `other` too (`--extra-data`).
+    fn append(&mut self, other: Prepared) -> Result<()> {
+        self.latents.append(other.latents)?;
+        self.ds.append(other.ds);
+        self.tokens.extend(other.tokens);
+        Ok(())
+    }
+}
+
 /// One batch on the device.
 pub(crate) struct Batch {
     pub(crate) ids: Tensor,
@@ -405,7 +421,12 @@ pub fn run(rc: &RunConfig, device: &Device) -> Result<RunSummary> {
         let tokens = tokenize(&ds, &tokenizer, cfg.max_instruction_tokens)?;
         Ok(Prepared { ds, latents, tokens })
     };
-    let train = prepare(train_ds, "train")?;
+    let mut train = prepare(train_ds, "train")?;
+    for (i, dir) in rc.extra_data.iter().enumerate() {
+        let extra = prepare(Dataset::load(dir)?, &format!("extra-{i}"))?;
+        tracing::info!(data = %dir.display(), episodes = extra.ds.episodes.len(), samples = extra.ds.samples().len(), "extra training data");
+        train.append(extra)?;
+    }
     let val_sets: Vec<(String, Prepared)> = [("test-easy", &rc.val_easy), ("test-hard", &rc.val_hard)]
         .into_iter()
         .filter_map(|(n, p)| p.as_ref().map(|p| (n, p)))
@@ -620,7 +641,7 @@ fn train_policy(
             expect("steps/lr/warmup", state.schedule == schedule, format!("schedule {:?}", state.schedule))?;
             expect("seed", state.seed == rc.seed, format!("--seed {}", state.seed))?;
             expect("variant", state.variant == rc.variant && state.preset == rc.preset, format!("--preset {} --variant {}", state.preset, state.variant))?;
-            expect("data", state.dataset_fingerprint == train.ds.fingerprint, "another dataset".into())?;
+            expect("data", state.dataset_fingerprint == train.ds.fingerprint, "another dataset (--data and every --extra-data, in order)".into())?;
             expect("vae", state.vae_sha256 == vae_sha, format!("another VAE (sha256 {})", state.vae_sha256))?;
             expect("lambda_action", state.lambda_action == cfg.lambda_action, format!("--lambda-action {}", state.lambda_action))?;
             expect("tau_sampling", state.tau_sampling == cfg.tau_sampling, format!("tau sampling {:?}", state.tau_sampling))?;

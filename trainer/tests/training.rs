@@ -302,6 +302,30 @@ fn global_conditioning_is_trained_recorded_and_checked(
     assert!(loaded(&model), "the server's loader reads {field}");
 }
 
+/// `--extra-data`: a takeover-style dataset (samples from `expert_from`)
+/// gets its own latent cache, joins the batches, and a resume without it is
+/// refused as another dataset.
+#[test]
+fn extra_data_is_cached_apart_trained_on_and_checked_on_resume() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let data = tmp.path().join("data");
+    common::make_dataset(&data, 3, 5);
+    let extra = tmp.path().join("takeover");
+    worldfly_trainer::synthetic::write_dataset(&extra, "takeover", 2, 6, 48).expect("extra dataset");
+    let index = extra.join("takeover.json");
+    let mut records: Vec<serde_json::Value> = serde_json::from_slice(&std::fs::read(&index).expect("index")).expect("json");
+    for r in &mut records {
+        r["expert_from"] = serde_json::json!(3);
+    }
+    std::fs::write(&index, serde_json::to_vec(&records).expect("json")).expect("write");
+
+    let (off, on, rc) = first_update_with_and_without(tmp.path(), &data, |rc| rc.extra_data = vec![extra.clone()]);
+    assert_ne!(off.loss, on.loss, "the extra samples must join the batches");
+    let cache: serde_json::Value = serde_json::from_slice(&std::fs::read(rc.work_dir.join("latents/extra-0/index.json")).expect("extra cache")).expect("json");
+    assert_eq!(cache["total_frames"], 12, "every frame of the extra data is cached, the policy's steps included");
+    refused_with_other_setting_then_finished(&rc, |o| o.extra_data.clear(), "--extra-data");
+}
+
 #[test]
 fn action_only_variant_trains_from_the_same_command() {
     let tmp = tempfile::tempdir().expect("tempdir");

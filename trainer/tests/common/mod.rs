@@ -18,6 +18,7 @@ pub fn tiny_run(data: &Path, root: &Path, steps: u64) -> RunConfig {
     let d = PresetDefaults::for_preset("tiny").expect("tiny preset");
     RunConfig {
         data: data.to_path_buf(),
+        extra_data: Vec::new(),
         preset: "tiny".into(),
         variant: Variant::WorldFly,
         out: root.join("model"),

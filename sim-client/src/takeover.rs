@@ -1,0 +1,208 @@
+//! Takeover episodes: the policy flies, then the A* expert takes over.
+//!
+//! Behaviour cloning trains only on the expert's own states; a policy that
+//! errs once is somewhere the expert never was (facing a wall, past the
+//! turn, stopped short) and has never seen what to do there. In closed loop
+//! that shows: the same policy that is right on 50 % of expert states ends a
+//! quarter of its episodes on off-table vectors and another quarter in a
+//! wall. The remedy of DAgger (Ross et al., 2011) and DART is to label the
+//! states the *policy* visits with the expert's actions. Here the expert is
+//! an A* planner that can start anywhere, so the labels are exact.
+//!
+//! One takeover episode per fork: the policy's recorded rollout up to visited
+//! step `k` (its frames become the history of the first training samples),
+//! then the expert's plan from that pose to the goal. The trainer samples
+//! only steps `t >= k` (`expert_from` in the exported index), so every
+//! sample's actions and future frames are the expert's, exactly the paper's
+//! sample definition, while the history of the first samples shows how the
+//! policy got there. Not in the paper (its Table 1 trains on expert
+//! trajectories only); `--extra-data` of the trainer makes it opt-in.
+//!
+//! Forks per rollout: always its last collision-free pose (where the policy
+//! stopped short, emitted an off-table vector or was about to fly into a
+//! wall: the most informative state), plus `forks - 1` other visited steps
+//! drawn from the episode's own seeded stream (step 0 only when nothing else
+//! is left: from there the takeover is the original demonstration).
+
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use worldfly_proto::action::Primitive;
+
+use crate::episodes::{stream_seed, Episode, MapContext};
+use crate::expert::{plan, DistanceField, ExpertParams, PlanError};
+use crate::metrics::EpisodeRecord;
+use crate::policy::id_hash;
+use crate::pose::Pose;
+use crate::uav::apply;
+
+/// A policy prefix followed by an expert plan, as an [`Episode`] whose
+/// `expert_actions` replay the whole flight from `start`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TakeoverEpisode {
+    pub episode: Episode,
+    /// Index of the first action that is the expert's (the fork step).
+    pub expert_from: usize,
+    /// Whether the policy's own action at the fork (when known) was the
+    /// expert's first action there: the on-policy agreement at fork states.
+    pub policy_agreed: Option<bool>,
+}
+
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum TakeoverError {
+    #[error("rollout {episode}: {yaws} yaws for {positions} positions (a record written before 19 Dec has none; rerun the rollouts)")]
+    MissingYaws { episode: String, positions: usize, yaws: usize },
+    #[error("rollout {episode}: no primitive moves visited pose {step} to pose {next}")]
+    NotAPrimitive { episode: String, step: usize, next: usize },
+    #[error("rollout {id} is not episode {episode}")]
+    WrongEpisode { id: String, episode: String },
+}
+
+/// The primitive that takes `from` to `to` by pure kinematics, if any.
+pub fn primitive_between(from: Pose, to: Pose) -> Option<Primitive> {
+    let close = |a: Pose, b: Pose| {
+        let d = (0..3).map(|i| (a.position[i] - b.position[i]).abs()).fold(0.0, f64::max);
+        let dy = (a.yaw - b.yaw).rem_euclid(std::f64::consts::TAU);
+        d < 1e-6 && dy.min(std::f64::consts::TAU - dy) < 1e-6
+    };
+    Primitive::ALL.into_iter().filter(|&p| p != Primitive::Stop).find(|&p| close(apply(from, p), to))
+}
+
+/// The visited poses of a rollout record.
+pub fn visited_poses(record: &EpisodeRecord) -> Result<Vec<Pose>, TakeoverError> {
+    if record.yaws.len() != record.positions.len() {
+        return Err(TakeoverError::MissingYaws { episode: record.id.clone(), positions: record.positions.len(), yaws: record.yaws.len() });
+    }
+    Ok(record.positions.iter().zip(&record.yaws).map(|(&p, &y)| Pose { position: p, yaw: y }).collect())
+}
+
+/// The fork steps of a rollout with `visited` poses: the last one, then up to
+/// `forks - 1` others (step 0 last), in increasing order.
+pub fn fork_steps(visited: usize, forks: usize, seed: u64, episode_id: &str) -> Vec<usize> {
+    if visited == 0 || forks == 0 {
+        return Vec::new();
+    }
+    let last = visited - 1;
+    let mut others: Vec<usize> = (1..last).collect();
+    let mut rng = ChaCha8Rng::seed_from_u64(stream_seed(seed, 0x7461_6b65, id_hash(episode_id))); // "take"
+    others.shuffle(&mut rng);
+    if last > 0 {
+        others.push(0);
+    }
+    let mut steps: Vec<usize> = std::iter::once(last).chain(others.into_iter().take(forks - 1)).collect();
+    steps.sort_unstable();
+    steps
+}
+
+/// The takeover episodes of one rollout of `episode` (see the module docs).
+/// Forks from which the expert finds no route are skipped (returned as the
+/// second value, with the planner's reason).
+pub fn takeovers(
+    ctx: &MapContext,
+    expert: &ExpertParams,
+    episode: &Episode,
+    record: &EpisodeRecord,
+    forks: usize,
+    seed: u64,
+) -> Result<(Vec<TakeoverEpisode>, Vec<(usize, PlanError)>), TakeoverError> {
+    if record.id != episode.id {
+        return Err(TakeoverError::WrongEpisode { id: record.id.clone(), episode: episode.id.clone() });
+    }
+    let poses = visited_poses(record)?;
+    // The policy's actions between visited poses (turns included: a turn
+    // changes only the yaw, so every executed move left its own pose).
+    let mut prefix = Vec::with_capacity(poses.len());
+    for (k, w) in poses.windows(2).enumerate() {
+        prefix.push(primitive_between(w[0], w[1]).ok_or_else(|| TakeoverError::NotAPrimitive { episode: record.id.clone(), step: k, next: k + 1 })?);
+    }
+    let kin = ctx.kinematics();
+    let field = DistanceField::to_goal(&ctx.free, [episode.goal[0], episode.goal[1]]);
+    let (mut out, mut failed) = (Vec::new(), Vec::new());
+    for k in fork_steps(poses.len(), forks, seed, &episode.id) {
+        let demo = match plan(&kin, poses[k], episode.goal, Some(&field), expert) {
+            Ok(p) => p,
+            Err(e) => {
+                failed.push((k, e));
+                continue;
+            }
+        };
+        let policy_agreed = prefix.get(k).map(|&a| Some(a) == demo.actions.first().copied());
+        let mut actions = prefix[..k].to_vec();
+        actions.extend_from_slice(&demo.actions);
+        let mut e = episode.clone();
+        e.id = format!("{}-t{k:03}", episode.id);
+        e.expert_actions = actions;
+        e.expert_length = demo.length;
+        out.push(TakeoverEpisode { episode: e, expert_from: k, policy_agreed });
+    }
+    Ok((out, failed))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::episodes::Split;
+    use crate::eval::{run_episode, EvalConfig};
+    use crate::policy::RandomPolicy;
+
+    #[test]
+    fn fork_steps_keep_the_last_pose_and_are_seeded() {
+        assert_eq!(fork_steps(0, 3, 1, "a"), Vec::<usize>::new());
+        assert_eq!(fork_steps(1, 3, 1, "a"), vec![0]);
+        assert_eq!(fork_steps(2, 3, 1, "a"), vec![0, 1], "step 0 only when nothing else is left");
+        let s = fork_steps(20, 3, 1, "a");
+        assert_eq!(s.len(), 3);
+        assert_eq!(*s.last().unwrap(), 19);
+        assert!(s.windows(2).all(|w| w[0] < w[1]) && s[0] >= 1, "{s:?}");
+        assert_eq!(s, fork_steps(20, 3, 1, "a"));
+        assert!((0..8).any(|seed| fork_steps(20, 3, seed, "a") != s), "the seed matters");
+    }
+
+    #[test]
+    fn primitive_between_inverts_every_move() {
+        let p = Pose { position: [10.0, -4.0, 9.0], yaw: 3.0 };
+        for a in Primitive::ALL.into_iter().filter(|&a| a != Primitive::Stop) {
+            assert_eq!(primitive_between(p, apply(p, a)), Some(a), "{a:?}");
+        }
+        assert_eq!(primitive_between(p, Pose { position: [11.0, -4.0, 9.0], yaw: 3.0 }), None);
+    }
+
+    /// Random rollouts on a small benchmark: every takeover replays the
+    /// policy's poses up to the fork, then flies the expert's plan to the goal.
+    #[test]
+    fn takeovers_replay_the_rollout_then_reach_the_goal() {
+        let b = crate::splits::two_map_test_benchmark("t");
+        let episodes = b.generate(Split::Hard, 0, 4).unwrap();
+        let mut made = 0;
+        for (i, episode) in episodes.iter().enumerate() {
+            let ctx = b.context(&episode.map).unwrap();
+            let mut policy = RandomPolicy::new(i as u64 + 3);
+            let record = run_episode(&mut policy, episode, ctx.kinematics(), None, EvalConfig::default()).unwrap();
+            let visited = visited_poses(&record).unwrap();
+            let (tk, failed) = takeovers(ctx, &b.expert, episode, &record, 3, 9).unwrap();
+            assert_eq!(tk.len() + failed.len(), fork_steps(visited.len(), 3, 9, &episode.id).len());
+            for t in &tk {
+                let k = t.expert_from;
+                let poses = t.episode.expert_poses();
+                assert_eq!(poses[..=k], visited[..=k], "{}: the prefix is the policy's flight", t.episode.id);
+                let last = apply(*poses.last().unwrap(), *t.episode.expert_actions.last().unwrap());
+                let d = (0..3).map(|j| (last.position[j] - episode.goal[j]).powi(2)).sum::<f64>().sqrt();
+                assert!(d <= b.expert.goal_tolerance + 1e-9, "{}: ends {d} m from the goal", t.episode.id);
+                assert_eq!(t.episode.expert_actions.last(), Some(&Primitive::Stop));
+                assert_eq!(t.episode.instruction, episode.instruction);
+                assert!(t.episode.id.starts_with(&episode.id));
+                made += 1;
+            }
+            if !failed.iter().any(|(k, _)| *k == visited.len() - 1) {
+                assert_eq!(tk.last().map(|t| t.expert_from), Some(visited.len() - 1), "the last pose is always a fork");
+            }
+        }
+        assert!(made >= 4, "{made}");
+        // A record without yaws (older files) is refused by name.
+        let ctx = b.context(&episodes[0].map).unwrap();
+        let mut record = run_episode(&mut RandomPolicy::new(1), &episodes[0], ctx.kinematics(), None, EvalConfig::default()).unwrap();
+        record.yaws.clear();
+        let err = takeovers(ctx, &b.expert, &episodes[0], &record, 2, 0).unwrap_err();
+        assert!(err.to_string().contains("yaws"), "{err}");
+    }
+}
