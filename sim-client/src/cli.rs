@@ -628,48 +628,30 @@ fn takeover(args: TakeoverArgs) -> Result<()> {
     println!("rollouts on the train split (recorded in {}):\n{}", rollouts.display(), summary.table());
 
     let records = crate::eval::read_records(&rollouts.join("episodes.jsonl"))?;
-    let by_id: std::collections::HashMap<&str, &Episode> = episodes.iter().map(|e| (e.id.as_str(), e)).collect();
     let fork_seed = crate::episodes::stream_seed(args.seed, 0x666f_726b, args.policy_seed); // "fork"
-    let (mut made, mut expert_from, mut unplanned, mut agreed, mut known) = (Vec::new(), Vec::new(), 0usize, 0usize, 0usize);
-    for r in &records {
-        let Some(episode) = by_id.get(r.id.as_str()) else { continue };
-        let ctx = bench.context(&episode.map).with_context(|| format!("episode {}: no map {}", episode.id, episode.map))?;
-        let (forks, failed) = crate::takeover::takeovers(ctx, &bench.expert, episode, r, args.forks, fork_seed)?;
-        unplanned += failed.len();
-        for t in forks {
-            if let Some(a) = t.policy_agreed {
-                known += 1;
-                agreed += usize::from(a);
-            }
-            expert_from.push(t.expert_from);
-            made.push(t.episode);
-        }
-    }
-    // Episode order, whatever order the rollouts finished in.
-    let mut order: Vec<usize> = (0..made.len()).collect();
-    order.sort_by(|&a, &b| made[a].id.cmp(&made[b].id));
-    let made: Vec<Episode> = order.iter().map(|&i| made[i].clone()).collect();
-    let expert_from: Vec<usize> = order.iter().map(|&i| expert_from[i]).collect();
     let camera = CameraParams { width: args.size, height: args.size, ..CameraParams::default() };
     let t = Instant::now();
-    let bar = ProgressBar::new(made.len() as u64);
-    let index = crate::datagen::export_from(&bench, Split::Train, &made, &expert_from, &args.out, &camera, &|| bar.inc(1))?;
+    let bar = ProgressBar::new(records.len() as u64);
+    let r = crate::takeover::export_takeovers(&bench, &episodes, &records, args.forks, fork_seed, &args.out, &camera, &|| bar.inc(1))?;
     bar.finish_and_clear();
-    let frames: usize = made.iter().map(|e| e.expert_actions.len()).sum();
-    let samples: usize = made.iter().zip(&expert_from).map(|(e, k)| e.expert_actions.len() - k).sum();
     println!(
         "wrote {} takeover episodes ({} frames, {} training samples) from {} rollouts to {} in {:.1} s (index {}); {} forks without an expert route skipped",
-        made.len(),
-        frames,
-        samples,
+        r.episodes,
+        r.frames,
+        r.samples,
         records.len(),
         args.out.display(),
         t.elapsed().as_secs_f64(),
-        index.display(),
-        unplanned
+        r.index.display(),
+        r.unplanned
     );
-    if known > 0 {
-        println!("the policy's action at the fork was the expert's at {agreed} of {known} forks ({:.1} %)", 100.0 * agreed as f64 / known as f64);
+    if r.forks_with_policy_action > 0 {
+        println!(
+            "the policy's action at the fork was the expert's at {} of {} forks ({:.1} %)",
+            r.policy_agreed,
+            r.forks_with_policy_action,
+            100.0 * r.policy_agreed as f64 / r.forks_with_policy_action as f64
+        );
     }
     Ok(())
 }

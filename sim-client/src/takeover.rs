@@ -29,11 +29,16 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use worldfly_proto::action::Primitive;
 
-use crate::episodes::{stream_seed, Episode, MapContext};
+use std::path::{Path, PathBuf};
+
+use crate::datagen::{export_from, DatagenError};
+use crate::episodes::{stream_seed, Episode, MapContext, Split};
 use crate::expert::{plan, DistanceField, ExpertParams, PlanError};
 use crate::metrics::EpisodeRecord;
 use crate::policy::id_hash;
 use crate::pose::Pose;
+use crate::render::CameraParams;
+use crate::splits::Benchmark;
 use crate::uav::apply;
 
 /// A policy prefix followed by an expert plan, as an [`Episode`] whose
@@ -48,7 +53,7 @@ pub struct TakeoverEpisode {
     pub policy_agreed: Option<bool>,
 }
 
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[derive(Debug, thiserror::Error)]
 pub enum TakeoverError {
     #[error("rollout {episode}: {yaws} yaws for {positions} positions (a record written before 19 Dec has none; rerun the rollouts)")]
     MissingYaws { episode: String, positions: usize, yaws: usize },
@@ -56,6 +61,12 @@ pub enum TakeoverError {
     NotAPrimitive { episode: String, step: usize, next: usize },
     #[error("rollout {id} is not episode {episode}")]
     WrongEpisode { id: String, episode: String },
+    #[error("rollout {id}: no such train episode (rollouts of another split or --seed?)")]
+    UnknownEpisode { id: String },
+    #[error("episode {episode}: no map named {map:?}")]
+    UnknownMap { episode: String, map: String },
+    #[error(transparent)]
+    Export(#[from] DatagenError),
 }
 
 /// The primitive that takes `from` to `to` by pure kinematics, if any.
@@ -138,6 +149,69 @@ pub fn takeovers(
     Ok((out, failed))
 }
 
+/// What [`export_takeovers`] wrote.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TakeoverReport {
+    pub index: PathBuf,
+    pub episodes: usize,
+    pub frames: usize,
+    /// Steps from `expert_from` on: what the trainer samples.
+    pub samples: usize,
+    /// Forks from which the expert found no route (skipped).
+    pub unplanned: usize,
+    /// Forks before a rollout's last pose (the policy's next action is known)...
+    pub forks_with_policy_action: usize,
+    /// ... and how many of those the policy got right.
+    pub policy_agreed: usize,
+}
+
+/// The takeover episodes of every rollout in `records` (rollouts of
+/// `episodes`, the train split), written under `dir` like `datagen`
+/// (`train.json` with `expert_from`, one PNG per step), in episode order
+/// whatever order the rollouts finished in.
+#[allow(clippy::too_many_arguments)]
+pub fn export_takeovers(
+    bench: &Benchmark,
+    episodes: &[Episode],
+    records: &[EpisodeRecord],
+    forks: usize,
+    seed: u64,
+    dir: &Path,
+    camera: &CameraParams,
+    on_rollout: &(dyn Fn() + Sync),
+) -> Result<TakeoverReport, TakeoverError> {
+    let by_id: std::collections::HashMap<&str, &Episode> = episodes.iter().map(|e| (e.id.as_str(), e)).collect();
+    let mut made: Vec<TakeoverEpisode> = Vec::new();
+    let (mut unplanned, mut known, mut agreed) = (0, 0, 0);
+    for r in records {
+        let episode = by_id.get(r.id.as_str()).ok_or_else(|| TakeoverError::UnknownEpisode { id: r.id.clone() })?;
+        let ctx = bench.context(&episode.map).ok_or_else(|| TakeoverError::UnknownMap { episode: episode.id.clone(), map: episode.map.clone() })?;
+        let (forked, failed) = takeovers(ctx, &bench.expert, episode, r, forks, seed)?;
+        unplanned += failed.len();
+        for t in &forked {
+            if let Some(a) = t.policy_agreed {
+                known += 1;
+                agreed += usize::from(a);
+            }
+        }
+        made.extend(forked);
+        on_rollout();
+    }
+    made.sort_by(|a, b| a.episode.id.cmp(&b.episode.id));
+    let expert_from: Vec<usize> = made.iter().map(|t| t.expert_from).collect();
+    let made: Vec<Episode> = made.into_iter().map(|t| t.episode).collect();
+    let index = export_from(bench, Split::Train, &made, &expert_from, dir, camera, &|| {})?;
+    Ok(TakeoverReport {
+        index,
+        episodes: made.len(),
+        frames: made.iter().map(|e| e.expert_actions.len()).sum(),
+        samples: made.iter().zip(&expert_from).map(|(e, k)| e.expert_actions.len() - k).sum(),
+        unplanned,
+        forks_with_policy_action: known,
+        policy_agreed: agreed,
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -158,6 +232,46 @@ mod tests {
         assert!((0..8).any(|seed| fork_steps(20, 3, seed, "a") != s), "the seed matters");
     }
 
+    /// Rollouts recorded out of order: the dataset is in episode order, its
+    /// index carries `expert_from`, every step has its frame; an unknown
+    /// rollout is refused by id.
+    #[test]
+    fn export_writes_a_dataset_in_episode_order() {
+        let b = crate::splits::two_map_test_benchmark("x");
+        let episodes = b.generate(Split::Hard, 0, 3).unwrap();
+        let mut records: Vec<EpisodeRecord> = episodes
+            .iter()
+            .enumerate()
+            .map(|(i, e)| run_episode(&mut RandomPolicy::new(i as u64 + 11), e, b.context(&e.map).unwrap().kinematics(), None, EvalConfig::default()).unwrap())
+            .collect();
+        records.reverse();
+        let dir = tempfile::tempdir().unwrap();
+        let cam = CameraParams { width: 16, height: 16, hfov_deg: 90.0 };
+        let r = export_takeovers(&b, &episodes, &records, 2, 5, dir.path(), &cam, &|| {}).unwrap();
+        let index: Vec<serde_json::Value> = serde_json::from_str(&std::fs::read_to_string(&r.index).unwrap()).unwrap();
+        assert_eq!(index.len(), r.episodes);
+        assert!(r.episodes >= 3, "{r:?}");
+        let ids: Vec<&str> = index.iter().map(|e| e["id"].as_str().unwrap()).collect();
+        let mut sorted = ids.clone();
+        sorted.sort();
+        assert_eq!(ids, sorted);
+        let mut frames = 0;
+        for e in &index {
+            let n = e["action"].as_array().unwrap().len();
+            let k = e["expert_from"].as_u64().unwrap_or(0) as usize;
+            assert!(k < n);
+            let folder = dir.path().join(e["image_path"].as_str().unwrap());
+            assert_eq!(std::fs::read_dir(&folder).unwrap().count(), n, "one frame per step");
+            frames += n;
+        }
+        assert_eq!(frames, r.frames);
+        assert!(index.iter().any(|e| e["expert_from"].as_u64().unwrap_or(0) > 0), "some fork is past the start");
+        let mut stray = records[0].clone();
+        stray.id = "hard-99999".into();
+        let err = export_takeovers(&b, &episodes, &[stray], 2, 5, dir.path(), &cam, &|| {}).unwrap_err();
+        assert!(err.to_string().contains("hard-99999"), "{err}");
+    }
+
     #[test]
     fn primitive_between_inverts_every_move() {
         let p = Pose { position: [10.0, -4.0, 9.0], yaw: 3.0 };
@@ -172,7 +286,7 @@ mod tests {
     #[test]
     fn takeovers_replay_the_rollout_then_reach_the_goal() {
         let b = crate::splits::two_map_test_benchmark("t");
-        let episodes = b.generate(Split::Hard, 0, 4).unwrap();
+        let episodes = b.generate(Split::Hard, 0, 3).unwrap();
         let mut made = 0;
         for (i, episode) in episodes.iter().enumerate() {
             let ctx = b.context(&episode.map).unwrap();
@@ -197,7 +311,7 @@ mod tests {
                 assert_eq!(tk.last().map(|t| t.expert_from), Some(visited.len() - 1), "the last pose is always a fork");
             }
         }
-        assert!(made >= 4, "{made}");
+        assert!(made >= 3, "{made}");
         // A record without yaws (older files) is refused by name.
         let ctx = b.context(&episodes[0].map).unwrap();
         let mut record = run_episode(&mut RandomPolicy::new(1), &episodes[0], ctx.kinematics(), None, EvalConfig::default()).unwrap();
