@@ -75,28 +75,9 @@ fn takeover_episodes_sample_from_the_expert_and_datasets_join() {
 fn datagen_records_load_with_frames_and_samples() {
     let tmp = tempfile::tempdir().expect("tempdir");
     let dir = tmp.path();
-    let actions = vec![1usize, 2, 8, 0];
-    let rec = OpenFlyEpisode {
-        expert_from: 0,
-        id: "train-0000".into(),
-        image_path: "images/train-0000".into(),
-        gpt_instruction: "Turn left at the crossing, then fly 6 m and stop.".into(),
-        action: actions.clone(),
-        index_list: (0..actions.len()).map(|k| k.to_string()).collect(),
-        pos: vec![[0.0, 0.0, 8.0]; actions.len()],
-        yaw: vec![0.0; actions.len()],
-        map: "canyon-a".into(),
-        intersection: 3,
-        split: Split::Train,
-        goal: [0.0, 9.0, 8.0],
-        expert_length: 9.0,
-    };
-    let folder = dir.join(&rec.image_path);
-    std::fs::create_dir_all(&folder).expect("mkdir");
-    for k in 0..actions.len() {
-        image::RgbImage::from_pixel(224, 224, image::Rgb([k as u8 * 40, 0, 0])).save(folder.join(format!("{k:03}.png"))).expect("png");
-    }
-    std::fs::write(dir.join("train.json"), serde_json::to_vec(&vec![rec]).expect("json")).expect("write");
+    write_dataset(dir, &[record("train-0000", &[1, 2, 8, 0], 0)]);
+    let index = std::fs::read_to_string(dir.join("train.json")).expect("index");
+    assert!(!index.contains("expert_from"), "absent when 0, so OpenFly readers see their own fields");
 
     let ds = Dataset::load(dir).expect("dataset");
     assert_eq!(ds.episodes.len(), 1);
