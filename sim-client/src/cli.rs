@@ -156,6 +156,11 @@ struct ServerPolicyArgs {
     /// Decay alpha of --action-voting (a chunk from k steps ago weighs exp(-alpha k)).
     #[arg(long, default_value_t = crate::voting::PAPER_DECAY)]
     vote_decay: f64,
+    /// Sampled chunks per step: ask for N chunks (each with its own sampler
+    /// seed) and execute the one whose first action is the most frequent
+    /// valid one (sampling consensus; not in the paper). 1 = one Plan per step.
+    #[arg(long, default_value_t = 1, value_name = "N")]
+    consensus: usize,
 }
 
 /// Optional LLM merging of the instruction phrases (the paper uses Qwen3-VL).
@@ -527,6 +532,7 @@ fn evaluate_remote(
         denoising_steps: a.denoising_steps,
         imagination: a.imagination_metrics,
         voting,
+        consensus: crate::consensus::check_samples(a.consensus)?,
     };
     // Two runtime threads are plenty: they only move bytes; the episode
     // workers (rendering) are plain threads.
@@ -535,7 +541,7 @@ fn evaluate_remote(
     let pool = ServerPool::new(&a.servers, a.api_key.as_deref(), retry, timeout)?;
     let (info, model) = rt.block_on(check_servers(&pool, &settings))?;
     eprintln!(
-        "server {}: model {} (sha256 {}..., preset {}, variant {}, device {}, server {}), {} denoising steps{}, {} episodes in flight{}{}",
+        "server {}: model {} (sha256 {}..., preset {}, variant {}, device {}, server {}), {} denoising steps{}, {} episodes in flight{}{}{}",
         pool.urls().join(","),
         model.model_id,
         model.model_sha256.get(..12).unwrap_or(&model.model_sha256),
@@ -548,6 +554,7 @@ fn evaluate_remote(
         a.concurrency,
         if a.imagination_metrics { ", imagination metrics" } else { "" },
         voting.map(|(m, alpha)| format!(", action voting m={m} alpha={alpha}")).unwrap_or_default(),
+        model.consensus.map(|n| format!(", consensus of {n} samples")).unwrap_or_default(),
     );
     let cameras = map_cameras(bench);
     let world = |e: &Episode| {

@@ -15,6 +15,7 @@
 //! - [`policy`], [`eval`], [`camera`]: the policy contract, reference policies, the evaluation loop.
 //! - [`datagen`], [`stats`]: OpenFly-format dataset export; split statistics and plots.
 //! - [`voting`]: the paper's temporal action voting (action cache m, decay alpha).
+//! - [`consensus`]: sampling consensus (N sampled chunks per step, the most frequent first action).
 //! - [`takeover`]: takeover episodes (the policy flies, the A* expert takes over) for DAgger-style training data.
 //! - [`imagination`]: PSNR / SSIM of imagined future frames against rendered ones.
 //! - [`report`], [`frames_out`]: the report folder of a run (maps, chart, report.md); `--save-frames` sheets.
@@ -48,4 +49,5 @@ pub mod imagination;
 pub mod report;
 pub mod frames_out;
 pub mod voting;
+pub mod consensus;
 pub mod takeover;

@@ -207,6 +207,10 @@ pub struct ModelInfo {
     /// `[cache m, decay alpha]` when `--action-voting` executed the chunks.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub action_voting: Option<(usize, f64)>,
+    /// Sampled chunks per step when `--consensus N` (N > 1) picked the
+    /// executed one ([`crate::consensus`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub consensus: Option<usize>,
 }
 
 /// `", action noise scale 0.5"` when the sampler's temperature is not the
@@ -464,7 +468,7 @@ impl Summary {
         }
         if let Some(m) = &self.model {
             s.push_str(&format!(
-                "model {} ({} {}, {}, server {}, {} denoising steps{}{})\n",
+                "model {} ({} {}, {}, server {}, {} denoising steps{}{}{})\n",
                 m.model_id,
                 m.preset,
                 m.variant,
@@ -472,7 +476,8 @@ impl Summary {
                 m.server_version,
                 m.denoising_steps,
                 noise_scale_note(m.action_noise_scale),
-                m.action_voting.map(|(c, d)| format!(", action voting m={c} alpha={d}")).unwrap_or_default()
+                m.action_voting.map(|(c, d)| format!(", action voting m={c} alpha={d}")).unwrap_or_default(),
+                m.consensus.map(|n| format!(", consensus of {n} samples")).unwrap_or_default()
             ));
         }
         s.push_str("length   episodes   NE (m)   SR (%)  SPL (%)\n");

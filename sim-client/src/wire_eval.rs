@@ -30,6 +30,7 @@ use worldfly_proto::action::{decode_action, Primitive, ACTION_DIM};
 use worldfly_proto::frame::{decode_frame, rgb8_frame};
 use worldfly_proto::v1::{InfoResponse, PlanOptions, PlanRequest, PlanResponse};
 
+use crate::consensus;
 use crate::episodes::{stream_seed, Episode};
 use crate::eval::{write_summary_with, Camera, EpisodeRunner, EvalConfig, EvalError, ProgressFn, RecordFile};
 use crate::frames_out::EpisodeFrames;
@@ -60,6 +61,8 @@ pub struct WireSettings {
     /// `(cache m, decay alpha)` of temporal action voting; `None`: execute the
     /// first action of each chunk.
     pub voting: Option<(usize, f64)>,
+    /// Sampled chunks per step ([`crate::consensus`]); 1: one Plan per step.
+    pub consensus: usize,
 }
 
 /// The kinematics and camera of an episode's map (`None`: unknown map).
@@ -119,6 +122,7 @@ pub async fn check_servers(pool: &ServerPool, settings: &WireSettings) -> Result
         // Servers older than the field do not send it: they sampled at 1.
         action_noise_scale: info.action_noise_scale.unwrap_or(1.0),
         action_voting: settings.voting,
+        consensus: (settings.consensus > 1).then_some(settings.consensus),
     };
     Ok((info, model))
 }
@@ -158,18 +162,21 @@ fn check_resumable(dir: &Path, run: &WireRun<'_>, model: &ModelInfo) -> Result<(
             || m.denoising_steps != model.denoising_steps
             || m.action_voting != model.action_voting
             || m.action_noise_scale != model.action_noise_scale
+            || m.consensus != model.consensus
         {
             return Err(WireError::Resume(format!(
-                "{} was recorded with model sha256 {}, {} denoising steps, voting {:?}, action noise scale {}; this run has sha256 {}, {} steps, voting {:?}, action noise scale {}; use another --out",
+                "{} was recorded with model sha256 {}, {} denoising steps, voting {:?}, action noise scale {}, consensus {:?}; this run has sha256 {}, {} steps, voting {:?}, action noise scale {}, consensus {:?}; use another --out",
                 dir.display(),
                 m.model_sha256,
                 m.denoising_steps,
                 m.action_voting,
                 m.action_noise_scale,
+                m.consensus,
                 model.model_sha256,
                 model.denoising_steps,
                 model.action_voting,
-                model.action_noise_scale
+                model.action_noise_scale,
+                model.consensus
             )));
         }
     }
@@ -310,20 +317,28 @@ fn play_episode(
         if let (Some(sheets), Some(newest)) = (sheets.as_mut(), history.last()) {
             sheets.push_observation(step, newest);
         }
-        let request = PlanRequest {
-            instruction: episode.instruction.clone(),
-            frames: history.iter().map(|f| rgb8_frame(f)).collect(),
-            options: Some(PlanOptions {
-                denoising_steps: settings.denoising_steps,
-                return_future_frames: settings.imagination,
-                seed: Some(plan_seed(settings.seed, &episode.id, step)),
-            }),
-            episode_id: episode.id.clone(),
-            step: u32::try_from(step).unwrap_or(u32::MAX),
-        };
-        let response = rt.block_on(pool.plan(&mut lease, &request))?;
+        let step_seed = plan_seed(settings.seed, &episode.id, step);
+        let mut samples = Vec::with_capacity(settings.consensus.max(1));
+        for j in 0..settings.consensus.max(1) {
+            let request = PlanRequest {
+                instruction: episode.instruction.clone(),
+                frames: history.iter().map(|f| rgb8_frame(f)).collect(),
+                options: Some(PlanOptions {
+                    denoising_steps: settings.denoising_steps,
+                    return_future_frames: settings.imagination,
+                    seed: Some(consensus::sample_seed(step_seed, j)),
+                }),
+                episode_id: episode.id.clone(),
+                step: u32::try_from(step).unwrap_or(u32::MAX),
+            };
+            let response = rt.block_on(pool.plan(&mut lease, &request))?;
+            let protocol = |problem: String| WireError::Protocol { server: lease.url().to_string(), episode: episode.id.clone(), step, problem };
+            let vectors = chunk_vectors(&response, CHUNK_LEN).map_err(protocol)?;
+            samples.push((response, vectors));
+        }
+        let firsts: Vec<&[f32]> = samples.iter().map(|(_, v)| v[0].as_slice()).collect();
+        let (response, vectors) = samples.swap_remove(consensus::choose(&firsts));
         let protocol = |problem: String| WireError::Protocol { server: lease.url().to_string(), episode: episode.id.clone(), step, problem };
-        let vectors = chunk_vectors(&response, CHUNK_LEN).map_err(protocol)?;
         if settings.imagination {
             let (imagined, real) = imagination_step(&response, &vectors, runner.pose(), kin, camera, &mut scores).map_err(protocol)?;
             if let Some(sheets) = sheets.as_mut() {

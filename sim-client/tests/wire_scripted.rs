@@ -33,6 +33,9 @@ use worldfly_sim::wire_eval::{check_servers, plan_seed, run_split_remote, WireEr
 struct Scripted {
     exhausted: AtomicUsize,
     invalid_at: Option<(String, u32)>,
+    /// Answer an off-table vector to every Plan planned with the step's own
+    /// seed (sample 0 of `--consensus`; every Plan without it).
+    step_seed_invalid: bool,
     calls: Mutex<Vec<(String, u32, u64, usize)>>,
 }
 
@@ -52,7 +55,10 @@ impl Planner for Shared {
             return Err(Status::invalid_argument("frames[0].data: scripted refusal"));
         }
         let p = if r.step < 2 { Primitive::Forward3m } else { Primitive::Stop };
-        let action = Action { vector: p.centred_vector().to_vec(), primitive: p as i32, valid: true };
+        let mut action = Action { vector: p.centred_vector().to_vec(), primitive: p as i32, valid: true };
+        if self.0.step_seed_invalid && seed == plan_seed(11, &r.episode_id, r.step as usize) {
+            action = Action { vector: vec![9.5; 8], primitive: 0, valid: false };
+        }
         Ok(Response::new(PlanResponse { actions: vec![action; 4], model_id: "scripted".into(), ..PlanResponse::default() }))
     }
 
@@ -117,7 +123,7 @@ fn episodes(n: usize) -> Vec<Episode> {
 }
 
 fn settings(concurrency: usize, voting: Option<(usize, f64)>) -> WireSettings {
-    WireSettings { config: EvalConfig::default(), concurrency, seed: 11, denoising_steps: None, imagination: false, voting }
+    WireSettings { config: EvalConfig::default(), concurrency, seed: 11, denoising_steps: None, imagination: false, voting, consensus: 1 }
 }
 
 const FAST: RetryPolicy = RetryPolicy { limit: 5, initial: Duration::from_millis(5), max: Duration::from_millis(20) };
@@ -184,6 +190,40 @@ async fn multi_step_episodes_are_reproducible_at_any_concurrency_and_retry_a_ful
         )
         .unwrap();
         assert_eq!(index["observation_steps"], serde_json::json!([0, 1, 2, 3]), "{}", r.id);
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn consensus_samples_every_step_with_its_own_seeds_and_outvotes_an_off_table_draw() {
+    let planner = Arc::new(Scripted { step_seed_invalid: true, ..Scripted::default() });
+    let url = serve(planner.clone()).await;
+    let dir = tempfile::tempdir().unwrap();
+    // One draw per step: the off-table vector ends every episode at its first step.
+    let single = dir.path().join("single");
+    let (model, _) = evaluate(&url, settings(2, None), episodes(2), &single, false).await.unwrap();
+    assert_eq!(model.consensus, None);
+    for r in read_records(&single.join("episodes.jsonl")).unwrap() {
+        assert_eq!((r.steps, r.ended_by), (1, EndedBy::InvalidAction), "{}", r.id);
+    }
+    planner.calls.lock().unwrap().clear();
+    // Three draws per step: two valid ones outvote it.
+    let three = dir.path().join("three");
+    let s = WireSettings { consensus: 3, ..settings(2, None) };
+    let (model, summary) = evaluate(&url, s, episodes(2), &three, false).await.unwrap();
+    assert_eq!(model.consensus, Some(3));
+    assert!(summary.contains("\"consensus\": 3"), "{summary}");
+    for r in read_records(&three.join("episodes.jsonl")).unwrap() {
+        assert_eq!((r.steps, r.ended_by), (3, EndedBy::Stop), "{}", r.id);
+    }
+    let calls = planner.calls.lock().unwrap().clone();
+    assert_eq!(calls.len(), 2 * 3 * 3, "3 Plans at each of 3 steps of 2 episodes");
+    for (id, step, _, _) in &calls {
+        let mut seeds: Vec<u64> = calls.iter().filter(|c| &c.0 == id && c.1 == *step).map(|c| c.2).collect();
+        let base = plan_seed(11, id, *step as usize);
+        let mut want: Vec<u64> = (0..3).map(|j| worldfly_sim::consensus::sample_seed(base, j)).collect();
+        seeds.sort_unstable();
+        want.sort_unstable();
+        assert_eq!(seeds, want, "{id} step {step}");
     }
 }
 
