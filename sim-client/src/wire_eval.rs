@@ -318,19 +318,25 @@ fn play_episode(
             sheets.push_observation(step, newest);
         }
         let step_seed = plan_seed(settings.seed, &episode.id, step);
-        let mut samples = Vec::with_capacity(settings.consensus.max(1));
-        for j in 0..settings.consensus.max(1) {
-            let request = PlanRequest {
-                instruction: episode.instruction.clone(),
-                frames: history.iter().map(|f| rgb8_frame(f)).collect(),
-                options: Some(PlanOptions {
-                    denoising_steps: settings.denoising_steps,
-                    return_future_frames: settings.imagination,
-                    seed: Some(consensus::sample_seed(step_seed, j)),
-                }),
-                episode_id: episode.id.clone(),
-                step: u32::try_from(step).unwrap_or(u32::MAX),
-            };
+        // One request per step; only the sampler seed differs between the
+        // consensus samples.
+        let mut request = PlanRequest {
+            instruction: episode.instruction.clone(),
+            frames: history.iter().map(|f| rgb8_frame(f)).collect(),
+            options: Some(PlanOptions {
+                denoising_steps: settings.denoising_steps,
+                return_future_frames: settings.imagination,
+                seed: Some(step_seed),
+            }),
+            episode_id: episode.id.clone(),
+            step: u32::try_from(step).unwrap_or(u32::MAX),
+        };
+        let samples_per_step = settings.consensus.max(1);
+        let mut samples = Vec::with_capacity(samples_per_step);
+        for j in 0..samples_per_step {
+            if let Some(options) = request.options.as_mut() {
+                options.seed = Some(consensus::sample_seed(step_seed, j));
+            }
             let response = rt.block_on(pool.plan(&mut lease, &request))?;
             let protocol = |problem: String| WireError::Protocol { server: lease.url().to_string(), episode: episode.id.clone(), step, problem };
             let vectors = chunk_vectors(&response, CHUNK_LEN).map_err(protocol)?;
