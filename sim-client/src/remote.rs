@@ -210,20 +210,36 @@ impl ServerPool {
     /// One Plan on the leased server, with retries (moving to the next server
     /// of the pool after each transient error; the lease follows).
     pub async fn plan(&self, lease: &mut Lease<'_>, request: &PlanRequest) -> Result<PlanResponse, RemoteError> {
-        let mut index = lease.index;
-        let result = self
-            .with_retries("Plan", &mut index, true, |i| {
-                let mut c = self.servers[i].client.clone();
-                let r = self.request(request.clone());
-                async move { c.plan(r).await }
-            })
-            .await;
-        if index != lease.index {
-            self.servers[lease.index].active.fetch_sub(1, Ordering::Relaxed);
+        let mut responses = self.plan_all(lease, std::slice::from_ref(request)).await?;
+        Ok(responses.remove(0))
+    }
+
+    /// Several Plans on the leased server at once, so that the server can
+    /// batch them (`--consensus N` sends the N samples of a step this way).
+    /// Each is retried like [`ServerPool::plan`]; the first that fails for
+    /// good fails the call and the others are dropped. Responses come in
+    /// request order. If retries moved a request to another server, the lease
+    /// follows the first one that moved.
+    pub async fn plan_all(&self, lease: &mut Lease<'_>, requests: &[PlanRequest]) -> Result<Vec<PlanResponse>, RemoteError> {
+        let leased = lease.index;
+        let calls = requests.iter().map(|request| async move {
+            let mut index = leased;
+            let response = self
+                .with_retries("Plan", &mut index, true, |i| {
+                    let mut c = self.servers[i].client.clone();
+                    let r = self.request(request.clone());
+                    async move { c.plan(r).await }
+                })
+                .await?;
+            Ok::<_, RemoteError>((response, index))
+        });
+        let answered = futures_util::future::try_join_all(calls).await?;
+        if let Some(&(_, index)) = answered.iter().find(|(_, index)| *index != leased) {
+            self.servers[leased].active.fetch_sub(1, Ordering::Relaxed);
             self.servers[index].active.fetch_add(1, Ordering::Relaxed);
             lease.index = index;
         }
-        result
+        Ok(answered.into_iter().map(|(response, _)| response).collect())
     }
 
     /// Run `call(server index)` until it succeeds, fails for good, or the

@@ -318,9 +318,9 @@ fn play_episode(
             sheets.push_observation(step, newest);
         }
         let step_seed = plan_seed(settings.seed, &episode.id, step);
-        // One request per step; only the sampler seed differs between the
-        // consensus samples.
-        let mut request = PlanRequest {
+        // One request per consensus sample, differing only in the sampler
+        // seed, all in flight at once so that the server batches them.
+        let request = PlanRequest {
             instruction: episode.instruction.clone(),
             frames: history.iter().map(|f| rgb8_frame(f)).collect(),
             options: Some(PlanOptions {
@@ -331,20 +331,24 @@ fn play_episode(
             episode_id: episode.id.clone(),
             step: u32::try_from(step).unwrap_or(u32::MAX),
         };
-        let samples_per_step = settings.consensus.max(1);
-        let mut samples = Vec::with_capacity(samples_per_step);
-        for j in 0..samples_per_step {
-            if let Some(options) = request.options.as_mut() {
-                options.seed = Some(consensus::sample_seed(step_seed, j));
-            }
-            let response = rt.block_on(pool.plan(&mut lease, &request))?;
-            let protocol = |problem: String| WireError::Protocol { server: lease.url().to_string(), episode: episode.id.clone(), step, problem };
+        let requests: Vec<PlanRequest> = (0..settings.consensus.max(1))
+            .map(|j| {
+                let mut r = request.clone();
+                if let Some(options) = r.options.as_mut() {
+                    options.seed = Some(consensus::sample_seed(step_seed, j));
+                }
+                r
+            })
+            .collect();
+        let responses = rt.block_on(pool.plan_all(&mut lease, &requests))?;
+        let protocol = |problem: String| WireError::Protocol { server: lease.url().to_string(), episode: episode.id.clone(), step, problem };
+        let mut samples = Vec::with_capacity(responses.len());
+        for response in responses {
             let vectors = chunk_vectors(&response, CHUNK_LEN).map_err(protocol)?;
             samples.push((response, vectors));
         }
         let firsts: Vec<&[f32]> = samples.iter().map(|(_, v)| v[0].as_slice()).collect();
         let (response, vectors) = samples.swap_remove(consensus::choose(&firsts));
-        let protocol = |problem: String| WireError::Protocol { server: lease.url().to_string(), episode: episode.id.clone(), step, problem };
         if settings.imagination {
             let (imagined, real) = imagination_step(&response, &vectors, runner.pose(), kin, camera, &mut scores).map_err(protocol)?;
             if let Some(sheets) = sheets.as_mut() {

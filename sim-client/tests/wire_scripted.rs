@@ -1,8 +1,8 @@
 //! `--policy server`'s loop against a scripted Planner on loopback: the
 //! multi-step paths a random-weight model never reaches (its vectors match no
 //! action, so its episodes end after one Plan): history frames, per-step
-//! seeds, action voting, retries of RESOURCE_EXHAUSTED, the same summary at
-//! any concurrency, and INVALID_ARGUMENT failing at once after the finished
+//! seeds, action voting, consensus samples in flight together, retries of
+//! RESOURCE_EXHAUSTED, the same summary at any concurrency, and INVALID_ARGUMENT failing at once after the finished
 //! episodes are written. The real server is exercised by
 //! `tests/tests/eval_over_wire.rs`.
 
@@ -36,7 +36,31 @@ struct Scripted {
     /// Answer an off-table vector to every Plan planned with the step's own
     /// seed (sample 0 of `--consensus`; every Plan without it).
     step_seed_invalid: bool,
+    /// Keep every Plan this long before answering, so concurrent ones overlap.
+    hold: Duration,
+    in_flight: AtomicUsize,
+    /// The most Plans ever in flight at once.
+    most_in_flight: AtomicUsize,
     calls: Mutex<Vec<(String, u32, u64, usize)>>,
+}
+
+impl Scripted {
+    fn answer(&self, r: PlanRequest) -> Result<Response<PlanResponse>, Status> {
+        let seed = r.options.as_ref().and_then(|o| o.seed).unwrap_or(0);
+        self.calls.lock().unwrap().push((r.episode_id.clone(), r.step, seed, r.frames.len()));
+        if self.exhausted.fetch_update(Ordering::SeqCst, Ordering::SeqCst, |n| n.checked_sub(1)).is_ok() {
+            return Err(Status::resource_exhausted("queue full"));
+        }
+        if self.invalid_at.as_ref() == Some(&(r.episode_id.clone(), r.step)) {
+            return Err(Status::invalid_argument("frames[0].data: scripted refusal"));
+        }
+        let p = if r.step < 2 { Primitive::Forward3m } else { Primitive::Stop };
+        let mut action = Action { vector: p.centred_vector().to_vec(), primitive: p as i32, valid: true };
+        if self.step_seed_invalid && seed == plan_seed(11, &r.episode_id, r.step as usize) {
+            action = Action { vector: vec![9.5; 8], primitive: 0, valid: false };
+        }
+        Ok(Response::new(PlanResponse { actions: vec![action; 4], model_id: "scripted".into(), ..PlanResponse::default() }))
+    }
 }
 
 /// The served handle (the test keeps another to read the log).
@@ -45,21 +69,12 @@ struct Shared(Arc<Scripted>);
 #[tonic::async_trait]
 impl Planner for Shared {
     async fn plan(&self, request: Request<PlanRequest>) -> Result<Response<PlanResponse>, Status> {
-        let r = request.into_inner();
-        let seed = r.options.as_ref().and_then(|o| o.seed).unwrap_or(0);
-        self.0.calls.lock().unwrap().push((r.episode_id.clone(), r.step, seed, r.frames.len()));
-        if self.0.exhausted.fetch_update(Ordering::SeqCst, Ordering::SeqCst, |n| n.checked_sub(1)).is_ok() {
-            return Err(Status::resource_exhausted("queue full"));
-        }
-        if self.0.invalid_at.as_ref() == Some(&(r.episode_id.clone(), r.step)) {
-            return Err(Status::invalid_argument("frames[0].data: scripted refusal"));
-        }
-        let p = if r.step < 2 { Primitive::Forward3m } else { Primitive::Stop };
-        let mut action = Action { vector: p.centred_vector().to_vec(), primitive: p as i32, valid: true };
-        if self.0.step_seed_invalid && seed == plan_seed(11, &r.episode_id, r.step as usize) {
-            action = Action { vector: vec![9.5; 8], primitive: 0, valid: false };
-        }
-        Ok(Response::new(PlanResponse { actions: vec![action; 4], model_id: "scripted".into(), ..PlanResponse::default() }))
+        let now = self.0.in_flight.fetch_add(1, Ordering::SeqCst) + 1;
+        self.0.most_in_flight.fetch_max(now, Ordering::SeqCst);
+        tokio::time::sleep(self.0.hold).await;
+        let answer = self.0.answer(request.into_inner());
+        self.0.in_flight.fetch_sub(1, Ordering::SeqCst);
+        answer
     }
 
     async fn info(&self, _: Request<InfoRequest>) -> Result<Response<InfoResponse>, Status> {
@@ -195,7 +210,8 @@ async fn multi_step_episodes_are_reproducible_at_any_concurrency_and_retry_a_ful
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn consensus_samples_every_step_with_its_own_seeds_and_outvotes_an_off_table_draw() {
-    let planner = Arc::new(Scripted { step_seed_invalid: true, ..Scripted::default() });
+    let hold = Duration::from_millis(100);
+    let planner = Arc::new(Scripted { step_seed_invalid: true, hold, ..Scripted::default() });
     let url = serve(planner.clone()).await;
     let dir = tempfile::tempdir().unwrap();
     // One draw per step: the off-table vector ends every episode at its first step.
@@ -206,6 +222,7 @@ async fn consensus_samples_every_step_with_its_own_seeds_and_outvotes_an_off_tab
         assert_eq!((r.steps, r.ended_by), (1, EndedBy::InvalidAction), "{}", r.id);
     }
     planner.calls.lock().unwrap().clear();
+    planner.most_in_flight.store(0, Ordering::SeqCst);
     // Three draws per step: two valid ones outvote it.
     let three = dir.path().join("three");
     let s = WireSettings { consensus: 3, ..settings(2, None) };
@@ -217,6 +234,11 @@ async fn consensus_samples_every_step_with_its_own_seeds_and_outvotes_an_off_tab
     }
     let calls = planner.calls.lock().unwrap().clone();
     assert_eq!(calls.len(), 2 * 3 * 3, "3 Plans at each of 3 steps of 2 episodes");
+    // The samples of a step are in flight together (so a server can batch
+    // them): one after another, 2 episode workers would keep at most 2 Plans
+    // in flight at a time.
+    let most = planner.most_in_flight.load(Ordering::SeqCst);
+    assert!(most > 2, "at most {most} Plans were in flight at once");
     for (id, step, _, _) in &calls {
         let mut seeds: Vec<u64> = calls.iter().filter(|c| &c.0 == id && c.1 == *step).map(|c| c.2).collect();
         let base = plan_seed(11, id, *step as usize);
