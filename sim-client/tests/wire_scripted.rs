@@ -2,8 +2,8 @@
 //! multi-step paths a random-weight model never reaches (its vectors match no
 //! action, so its episodes end after one Plan): history frames, per-step
 //! seeds, action voting, consensus samples in flight together, retries of
-//! RESOURCE_EXHAUSTED, the same summary at any concurrency, and INVALID_ARGUMENT failing at once after the finished
-//! episodes are written. The real server is exercised by
+//! RESOURCE_EXHAUSTED, the same summary at any concurrency, and
+//! INVALID_ARGUMENT failing at once after the finished episodes are written. The real server is exercised by
 //! `tests/tests/eval_over_wire.rs`.
 
 use std::collections::HashMap;
