@@ -207,19 +207,12 @@ impl ServerPool {
         Ok(out)
     }
 
-    /// One Plan on the leased server, with retries (moving to the next server
-    /// of the pool after each transient error; the lease follows).
-    pub async fn plan(&self, lease: &mut Lease<'_>, request: &PlanRequest) -> Result<PlanResponse, RemoteError> {
-        let mut responses = self.plan_all(lease, std::slice::from_ref(request)).await?;
-        Ok(responses.remove(0))
-    }
-
-    /// Several Plans on the leased server at once, so that the server can
-    /// batch them (`--consensus N` sends the N samples of a step this way).
-    /// Each is retried like [`ServerPool::plan`]; the first that fails for
-    /// good fails the call and the others are dropped. Responses come in
-    /// request order. If retries moved a request to another server, the lease
-    /// follows the first one that moved.
+    /// Plans on the leased server, all at once so that the server can batch
+    /// them (`--consensus N` sends the N samples of a step this way). Each is
+    /// retried, moving to the next server of the pool after each transient
+    /// error; the first that fails for good fails the call and the others
+    /// are dropped. Responses come in request order. If retries moved a
+    /// request to another server, the lease follows the first one that moved.
     pub async fn plan_all(&self, lease: &mut Lease<'_>, requests: &[PlanRequest]) -> Result<Vec<PlanResponse>, RemoteError> {
         let leased = lease.index;
         let calls = requests.iter().map(|request| async move {

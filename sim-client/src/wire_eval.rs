@@ -320,24 +320,18 @@ fn play_episode(
         let step_seed = plan_seed(settings.seed, &episode.id, step);
         // One request per consensus sample, differing only in the sampler
         // seed, all in flight at once so that the server batches them.
-        let request = PlanRequest {
-            instruction: episode.instruction.clone(),
-            frames: history.iter().map(|f| rgb8_frame(f)).collect(),
-            options: Some(PlanOptions {
-                denoising_steps: settings.denoising_steps,
-                return_future_frames: settings.imagination,
-                seed: Some(step_seed),
-            }),
-            episode_id: episode.id.clone(),
-            step: u32::try_from(step).unwrap_or(u32::MAX),
-        };
+        let frames: Vec<_> = history.iter().map(|f| rgb8_frame(f)).collect();
         let requests: Vec<PlanRequest> = (0..settings.consensus.max(1))
-            .map(|j| {
-                let mut r = request.clone();
-                if let Some(options) = r.options.as_mut() {
-                    options.seed = Some(consensus::sample_seed(step_seed, j));
-                }
-                r
+            .map(|j| PlanRequest {
+                instruction: episode.instruction.clone(),
+                frames: frames.clone(),
+                options: Some(PlanOptions {
+                    denoising_steps: settings.denoising_steps,
+                    return_future_frames: settings.imagination,
+                    seed: Some(consensus::sample_seed(step_seed, j)),
+                }),
+                episode_id: episode.id.clone(),
+                step: u32::try_from(step).unwrap_or(u32::MAX),
             })
             .collect();
         let responses = rt.block_on(pool.plan_all(&mut lease, &requests))?;
