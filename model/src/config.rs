@@ -161,6 +161,14 @@ pub struct WorldFlyConfig {
     /// the weights.
     #[serde(default)]
     pub history_conditioning: bool,
+    /// Condition every adaLN on the UAV's odometry as well: distance flown
+    /// and yaw turned since the episode started
+    /// (`transformer::DualBranchConfig::odometry_conditioning`; not the
+    /// paper's, which sees only the frames and the instruction). Every plan
+    /// request must then carry odometry. Absent in configs written before
+    /// 20 Dec: off. Changes the weights.
+    #[serde(default)]
+    pub odometry_conditioning: bool,
     /// Standard deviation of the action noise the sampler starts from
     /// (tau = 1). 1 is the trained prior (the paper's sampler); below 1 is
     /// the "temperature" knob of flow / diffusion policies: samples move
@@ -215,6 +223,7 @@ impl WorldFlyConfig {
             action_prediction: ActionPrediction::Velocity,
             pooled_text: false,
             history_conditioning: false,
+            odometry_conditioning: false,
             action_noise_scale: 1.0,
             action_normalizer: ActionNormalizer::from_table(),
             text,
@@ -268,6 +277,7 @@ impl WorldFlyConfig {
             action_prediction: ActionPrediction::Velocity,
             pooled_text: false,
             history_conditioning: false,
+            odometry_conditioning: false,
             action_noise_scale: 1.0,
             action_normalizer: ActionNormalizer::from_table(),
             text,
@@ -315,6 +325,7 @@ impl WorldFlyConfig {
             action_prediction: ActionPrediction::Velocity,
             pooled_text: false,
             history_conditioning: false,
+            odometry_conditioning: false,
             action_noise_scale: 1.0,
             action_normalizer: ActionNormalizer::from_table(),
             text,
@@ -389,6 +400,7 @@ impl WorldFlyConfig {
             action_dim: self.action_dim,
             pooled_text: self.pooled_text,
             history_conditioning: self.history_conditioning,
+            odometry_conditioning: self.odometry_conditioning,
         }
     }
 

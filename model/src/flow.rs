@@ -326,6 +326,10 @@ pub struct FlowTargets {
     pub future: Option<Tensor>,
     /// `[B, K, 8]` normalised actions ([`ActionNormalizer::targets_tensor`]).
     pub actions: Tensor,
+    /// `[B, ODOMETRY_FEATURES]` odometry at each sample's step
+    /// (`worldfly_proto::Odometry::features`); required by a model with
+    /// `odometry_conditioning`, ignored otherwise.
+    pub odometry: Option<Tensor>,
 }
 
 /// The random draws of one training step.
@@ -395,7 +399,7 @@ pub fn flow_matching_loss(
     lambda_action: f64,
     prediction: ActionPrediction,
 ) -> Result<FlowLoss> {
-    let history = model.prepare_history(&targets.history)?;
+    let history = model.prepare_observation(&targets.history, targets.odometry.as_ref())?;
     let noisy_future = match (&targets.future, &noise.world) {
         (Some(x), Some(eps)) => Some(interpolate(x, eps, &noise.tau)?),
         _ => None,

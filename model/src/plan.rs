@@ -31,6 +31,7 @@ use crate::error::ModelError;
 use crate::flow::{decode_actions, euler_sample, seeded_normal, PlannedAction};
 use crate::text::{InstructionTokenizer, T5TextEncoder, TokenizedInstruction};
 use crate::transformer::DualBranchTransformer;
+use worldfly_proto::{Odometry, ODOMETRY_FEATURES};
 
 /// Sentences the tokenizer of an untrained model ([`WorldFly::write_untrained`])
 /// is fitted on.
@@ -85,6 +86,9 @@ pub struct PlanInput {
     pub seed: u64,
     /// Decode and return the K predicted future frames.
     pub return_future_frames: bool,
+    /// Distance flown and yaw turned since the episode started; required by
+    /// a model with `odometry_conditioning`, ignored otherwise.
+    pub odometry: Option<Odometry>,
 }
 
 /// The encoded instruction: T5 output of the unpadded token sequence,
@@ -114,6 +118,8 @@ pub struct PreparedPlan {
     pub denoising_steps: Option<usize>,
     pub seed: u64,
     pub return_future_frames: bool,
+    /// See [`PlanInput::odometry`].
+    pub odometry: Option<Odometry>,
 }
 
 /// Wall-clock milliseconds per stage. `denoise_ms` and `decode_ms` are those
@@ -386,6 +392,7 @@ impl WorldFly {
                 denoising_steps: r.denoising_steps,
                 seed: r.seed,
                 return_future_frames: r.return_future_frames,
+                odometry: r.odometry,
             });
         }
         let mut out = self.plan_with(&prepared)?;
@@ -414,6 +421,9 @@ impl WorldFly {
                     "frames",
                     format!("{} history latents, the model takes {}", r.history.len(), self.cfg.history_length),
                 ));
+            }
+            if self.cfg.odometry_conditioning && r.odometry.is_none() {
+                return Err(ModelError::input("odometry", "required: the model was trained with odometry_conditioning"));
             }
             steps_of.push(s);
         }
@@ -467,7 +477,13 @@ impl WorldFly {
             }
             hist.push(stacked);
         }
-        let history = self.transformer.prepare_history(&Tensor::stack(&hist, 0)?)?;
+        let odometry = if cfg.odometry_conditioning {
+            let features: Vec<f32> = batch.iter().flat_map(|r| r.odometry.unwrap_or_default().features()).collect();
+            Some(Tensor::from_vec(features, (b, ODOMETRY_FEATURES), dev)?)
+        } else {
+            None
+        };
+        let history = self.transformer.prepare_observation(&Tensor::stack(&hist, 0)?, odometry.as_ref())?;
         // Seeded noise, per request: world noise first, then action noise.
         let (k, c, h, w) = (cfg.chunk_length, cfg.latent_channels, cfg.latent_height, cfg.latent_width);
         let mut wn = Vec::with_capacity(b);

@@ -20,15 +20,35 @@ fn env_or(name: &str, default: f64) -> f64 {
 const VARIANTS: [Variant; 3] = [Variant::WorldFly, Variant::NoCoupling, Variant::ActionOnly];
 
 /// Every variant, without and with each global adaLN conditioning (pooled
-/// instruction, flattened history) and both together.
+/// instruction, flattened history, odometry) and the first two together.
 fn tiny_configs() -> Vec<WorldFlyConfig> {
     let mut out = Vec::new();
     for variant in VARIANTS {
-        for (pooled_text, history_conditioning) in [(false, false), (true, false), (false, true), (true, true)] {
-            out.push(WorldFlyConfig { pooled_text, history_conditioning, ..WorldFlyConfig::tiny().with_variant(variant) });
+        for (pooled_text, history_conditioning, odometry_conditioning) in
+            [(false, false, false), (true, false, false), (false, true, false), (true, true, false), (false, false, true)]
+        {
+            out.push(WorldFlyConfig {
+                pooled_text,
+                history_conditioning,
+                odometry_conditioning,
+                ..WorldFlyConfig::tiny().with_variant(variant)
+            });
         }
     }
     out
+}
+
+fn describe(cfg: &WorldFlyConfig) -> String {
+    format!(
+        "{} pooled_text={} history_conditioning={} odometry_conditioning={}",
+        cfg.variant, cfg.pooled_text, cfg.history_conditioning, cfg.odometry_conditioning
+    )
+}
+
+/// `[b, 2]` odometry features, different per row.
+fn odometry(b: usize, scale: f32) -> Tensor {
+    let v: Vec<f32> = (0..b).flat_map(|i| [scale * (20.0 + 35.0 * i as f32), scale * 30.0 * i as f32]).collect();
+    Tensor::from_vec(v, (b, 2), &Device::Cpu).unwrap()
 }
 
 fn targets(cfg: &WorldFlyConfig, b: usize, seed: u64) -> FlowTargets {
@@ -44,7 +64,8 @@ fn targets(cfg: &WorldFlyConfig, b: usize, seed: u64) -> FlowTargets {
         .map(|i| (0..cfg.chunk_length).map(|j| Primitive::ALL[(i * 3 + j) % 10]).collect())
         .collect();
     let actions = ActionNormalizer::from_table().targets_tensor(&chunks, &dev).unwrap();
-    FlowTargets { history, future, actions }
+    let odometry = cfg.odometry_conditioning.then(|| odometry(b, 1.0));
+    FlowTargets { history, future, actions, odometry }
 }
 
 /// Token ids for a batch with different lengths, so the mask matters.
@@ -62,7 +83,7 @@ fn text_batch(cfg: &WorldFlyConfig, b: usize) -> (Tensor, Tensor) {
 #[test]
 fn every_variable_of_every_variant_gets_a_finite_nonzero_gradient() {
     for cfg in tiny_configs() {
-        let variant = format!("{} pooled_text={} history_conditioning={}", cfg.variant, cfg.pooled_text, cfg.history_conditioning);
+        let variant = describe(&cfg);
         let vm = VarMap::new();
         let vb = seeded_var_builder(&vm, 5, &Device::Cpu);
         let text_encoder = T5TextEncoder::new(&cfg.text, vb.pp("text")).unwrap();
@@ -93,11 +114,13 @@ fn every_variable_of_every_variant_gets_a_finite_nonzero_gradient() {
             }
         }
         assert!(bad.is_empty(), "{variant}: {bad:#?}");
-        // Each global conditioning adds one map (weight and bias) per branch, which the checks above saw learn.
+        // Each global conditioning adds its maps (weight and bias each) to every branch, which the checks above saw learn.
         let branches = if cfg.variant.has_world_branch() { 2 } else { 1 };
-        for (name, on) in [("text_pool", cfg.pooled_text), ("history_pool", cfg.history_conditioning)] {
+        for (name, on, tensors) in
+            [("text_pool", cfg.pooled_text, 2), ("history_pool", cfg.history_conditioning, 2), ("odometry_fc", cfg.odometry_conditioning, 4)]
+        {
             let maps = data.keys().filter(|n| n.contains(name)).count();
-            assert_eq!(maps, if on { 2 * branches } else { 0 }, "{variant}: {name}");
+            assert_eq!(maps, if on { tensors * branches } else { 0 }, "{variant}: {name}");
         }
         // The analytic parameter count matches the built model.
         let built: usize = data.iter().filter(|(n, _)| n.starts_with("transformer.")).map(|(_, v)| v.elem_count()).sum();
@@ -111,7 +134,7 @@ fn every_variable_of_every_variant_gets_a_finite_nonzero_gradient() {
 #[test]
 fn output_shapes_and_masked_text_padding() {
     for cfg in tiny_configs() {
-        let variant = format!("{} pooled_text={} history_conditioning={}", cfg.variant, cfg.pooled_text, cfg.history_conditioning);
+        let variant = describe(&cfg);
         let vm = VarMap::new();
         let vb = seeded_var_builder(&vm, 5, &Device::Cpu);
         let model = DualBranchTransformer::new(&cfg.dual_branch(), vb).unwrap();
@@ -121,7 +144,7 @@ fn output_shapes_and_masked_text_padding() {
         let mask = Tensor::new(&[[1f32, 1., 1., 1., 1., 1.], [1., 1., 1., 0., 0., 0.]], &Device::Cpu).unwrap();
         let text = model.prepare_text(&e, &mask).unwrap();
         let t = targets(&cfg, b, 3);
-        let hist = model.prepare_history(&t.history).unwrap();
+        let hist = model.prepare_observation(&t.history, t.odometry.as_ref()).unwrap();
         let tau = Tensor::new(&[0.3f32, 0.9], &Device::Cpu).unwrap();
         let v = model.forward(&hist, &text, t.future.as_ref(), &t.actions, &tau).unwrap();
         assert_eq!(v.action.dims(), &[b, cfg.chunk_length, 8]);
@@ -136,6 +159,35 @@ fn output_shapes_and_masked_text_padding() {
         let a2 = model.forward(&hist, &text2, t.future.as_ref(), &t.actions, &tau).unwrap().action;
         let diff = (a1 - a2).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
         assert!(diff < 1e-6, "{variant}: padding leaked {diff}");
+    }
+}
+
+#[test]
+fn odometry_reaches_both_branches_only_when_conditioned_on_and_is_required_then() {
+    for on in [false, true] {
+        let cfg = WorldFlyConfig { odometry_conditioning: on, ..WorldFlyConfig::tiny() };
+        let vm = VarMap::new();
+        let model = DualBranchTransformer::new(&cfg.dual_branch(), seeded_var_builder(&vm, 5, &Device::Cpu)).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let e = seeded_normal(&mut rng, &[2, 4, cfg.text_dim], &Device::Cpu).unwrap();
+        let text = model.prepare_text(&e, &Tensor::ones((2, 4), DType::F32, &Device::Cpu).unwrap()).unwrap();
+        let t = targets(&WorldFlyConfig { odometry_conditioning: false, ..cfg.clone() }, 2, 4);
+        let tau = Tensor::new(&[0.5f32, 0.2], &Device::Cpu).unwrap();
+        let run = |scale: f32| {
+            let hist = model.prepare_observation(&t.history, Some(&odometry(2, scale))).unwrap();
+            model.forward(&hist, &text, t.future.as_ref(), &t.actions, &tau).unwrap()
+        };
+        let (near, far) = (run(1.0), run(3.0));
+        let max_diff = |a: &Tensor, b: &Tensor| (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert_eq!(max_diff(&near.action, &far.action) > 1e-6, on, "actions, odometry_conditioning={on}");
+        assert_eq!(max_diff(near.world.as_ref().unwrap(), far.world.as_ref().unwrap()) > 1e-6, on, "world, odometry_conditioning={on}");
+        let without = model.prepare_history(&t.history).unwrap();
+        let r = model.forward(&without, &text, t.future.as_ref(), &t.actions, &tau);
+        assert_eq!(r.is_err(), on, "odometry_conditioning={on}");
+        if on {
+            assert!(r.unwrap_err().to_string().contains("odometry"));
+            assert!(model.prepare_observation(&t.history, Some(&odometry(3, 1.0))).is_err(), "a wrong batch size is refused");
+        }
     }
 }
 
@@ -203,7 +255,7 @@ fn overfit_and_sample(cfg: WorldFlyConfig) {
     // Each step sees every sample `rep` times with independent (tau, noise).
     let rep = env_or("OVERFIT_REP", 2.0) as usize;
     let big = |t: &Tensor| t.repeat(&[rep, 1, 1, 1, 1][..t.rank()]).unwrap();
-    let targets = FlowTargets { history: big(&history), future: Some(big(&future)), actions: big(&actions) };
+    let targets = FlowTargets { history: big(&history), future: Some(big(&future)), actions: big(&actions), odometry: None };
     let text_big = big(&text_e);
     let mask_big = mask.repeat((rep, 1)).unwrap();
 

@@ -48,6 +48,7 @@ fn ltx_codec_model_saves_loads_and_plans_with_imagined_frames() {
         denoising_steps: Some(3),
         seed: 1,
         return_future_frames: true,
+        odometry: None,
     };
     let a = model.plan(std::slice::from_ref(&input)).unwrap().pop().unwrap();
     let frames = a.future_frames.as_ref().unwrap();

@@ -4,6 +4,7 @@
 use candle_core::Device;
 use worldfly_model::text::InstructionTokenizer;
 use worldfly_model::{FrameInput, Instruction, PlanInput, PreparedPlan, Rgb8Image, Variant, WorldFly, WorldFlyConfig};
+use worldfly_proto::Odometry;
 
 fn tokenizer() -> InstructionTokenizer {
     let corpus: Vec<String> = [
@@ -31,6 +32,7 @@ fn request(cfg: &WorldFlyConfig, text: &str, seed: u64, steps: usize, frames: bo
         denoising_steps: Some(steps),
         seed,
         return_future_frames: frames,
+        odometry: None,
     }
 }
 
@@ -87,7 +89,7 @@ fn plan_shapes_determinism_and_batching() {
     // Precomputed instruction embedding and frame latents give the same plan.
     let text = model.encode_instruction("fly forward along the street and turn left").unwrap();
     let history = model.encode_frames(&a.frames).unwrap();
-    let prepared = PreparedPlan { text, history, denoising_steps: Some(10), seed: 1, return_future_frames: false };
+    let prepared = PreparedPlan { text, history, denoising_steps: Some(10), seed: 1, return_future_frames: false, odometry: None };
     let p = model.plan_with(&[prepared]).unwrap();
     assert_eq!(vectors(&p[0]), vectors(o));
 }
@@ -112,6 +114,25 @@ fn long_instructions_are_truncated_and_bad_inputs_are_named() {
     assert!(model.plan(&[r]).unwrap_err().to_string().contains("denoising_steps"));
     let r = request(&cfg, "   ", 1, 2, false);
     assert!(model.plan(&[r]).unwrap_err().to_string().contains("instruction"));
+}
+
+#[test]
+fn an_odometry_conditioned_model_needs_odometry_and_plans_by_it() {
+    let cfg = WorldFlyConfig { odometry_conditioning: true, ..WorldFlyConfig::tiny() };
+    let model = WorldFly::random_init(cfg.clone(), tokenizer(), &Device::Cpu, 7).unwrap();
+    let r = request(&cfg, "fly forward for about 60 meters and stop", 1, 4, false);
+    let err = model.plan(std::slice::from_ref(&r)).unwrap_err();
+    assert!(matches!(err, worldfly_model::ModelError::Input { field: "odometry", .. }), "{err}");
+    let with = |distance_m: f32| PlanInput { odometry: Some(Odometry { distance_m, turned_deg: 90.0 }), ..r.clone() };
+    let (near, far) = (model.plan(&[with(10.0)]).unwrap(), model.plan(&[with(150.0)]).unwrap());
+    assert!(max_diff(&vectors(&near[0]), &vectors(&far[0])) > 1e-5);
+    // In a batch each request keeps its own odometry.
+    let both = model.plan(&[with(10.0), with(150.0)]).unwrap();
+    assert!(max_diff(&vectors(&both[0]), &vectors(&near[0])) < 1e-4);
+    assert!(max_diff(&vectors(&both[1]), &vectors(&far[0])) < 1e-4);
+    // A model without the option ignores it.
+    let plain = WorldFly::random_init(WorldFlyConfig::tiny(), tokenizer(), &Device::Cpu, 7).unwrap();
+    assert_eq!(vectors(&plain.plan(&[with(10.0)]).unwrap()[0]), vectors(&plain.plan(&[r]).unwrap()[0]));
 }
 
 #[test]

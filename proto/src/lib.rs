@@ -8,9 +8,12 @@
 //!   simulator side (sim-client) use this one table, so they agree exactly.
 //! - [`frame`]: wire frames (RGB8 / PNG / JPEG) to and from RGB images, with
 //!   errors that name the field.
+//! - [`odometry`]: distance flown and yaw turned since an episode started, the
+//!   input of models trained with `odometry_conditioning`.
 
 pub mod action;
 pub mod frame;
+pub mod odometry;
 
 /// Code generated from `worldfly/v1/planner.proto`.
 pub mod v1 {
@@ -21,4 +24,5 @@ pub mod v1 {
 /// The encoded `FileDescriptorSet` of `worldfly.v1`, for `tonic-reflection`.
 pub const FILE_DESCRIPTOR_SET: &[u8] = tonic::include_file_descriptor_set!("worldfly_v1_descriptor");
 
+pub use odometry::{Odometry, ODOMETRY_FEATURES};
 pub use action::{decode_action, DecodedAction, Motion, Primitive, ACTION_DIM, NUM_PRIMITIVES};

@@ -279,6 +279,7 @@ mod tests {
             return_future_frames: false,
             episode_id: "e".into(),
             step,
+            odometry: None,
         }
     }
 

@@ -30,7 +30,7 @@ use worldfly_model::{
 };
 use worldfly_proto::{
     v1::{ActionDefinition, ActionPrimitive, InfoResponse},
-    Primitive,
+    Odometry, Primitive,
 };
 
 use crate::{
@@ -59,6 +59,8 @@ pub struct ModelSummary {
     pub supports_future_frames: bool,
     /// The sampler's action noise scale in use (after `--action-noise-scale`).
     pub action_noise_scale: f64,
+    /// The model reads PlanRequest.odometry.
+    pub odometry_conditioning: bool,
 }
 
 impl ModelSummary {
@@ -92,6 +94,7 @@ impl ModelSummary {
             max_queue: args.max_queue as u32,
             supports_future_frames: self.supports_future_frames,
             action_noise_scale: Some(self.action_noise_scale),
+            odometry_conditioning: self.odometry_conditioning,
         }
     }
 
@@ -104,6 +107,7 @@ impl ModelSummary {
             max_denoising_steps: args.max_denoising_steps,
             model_width: self.image_width as u32,
             model_height: self.image_height as u32,
+            odometry_required: self.odometry_conditioning,
         }
     }
 
@@ -192,6 +196,7 @@ pub fn load(args: &ServerArgs) -> anyhow::Result<Loaded> {
         device: args.device.clone(),
         supports_future_frames: cfg.variant.has_world_branch(),
         action_noise_scale: cfg.action_noise_scale,
+        odometry_conditioning: cfg.odometry_conditioning,
     };
     let mut backend = ModelBackend::new(model, args.text_cache_size, args.frame_cache_size);
     tracing::info!(model = %summary.model_id, sha256 = %summary.model_sha256, action_noise_scale = summary.action_noise_scale, load_ms = started.elapsed().as_millis() as u64, "model loaded");
@@ -258,6 +263,7 @@ impl ModelBackend {
             denoising_steps: Some(1),
             seed: 0,
             return_future_frames: cfg.variant.has_world_branch(),
+            odometry: Some(Odometry::default()),
         }])?;
         Ok(())
     }
@@ -355,6 +361,7 @@ impl ModelBackend {
                 denoising_steps: Some(job.denoising_steps as usize),
                 seed: job.seed,
                 return_future_frames: job.return_future_frames,
+                odometry: job.odometry,
             });
             own_ms.push((text_ms, enc));
         }

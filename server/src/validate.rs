@@ -5,6 +5,7 @@ use image::RgbImage;
 use sha2::{Digest, Sha256};
 use worldfly_model::preprocess::resize_to_model;
 use worldfly_proto::v1::PlanRequest;
+use worldfly_proto::Odometry;
 
 use worldfly_proto::frame::decode_frame;
 
@@ -25,6 +26,8 @@ pub struct Limits {
     /// The model's internal resolution; frames of other sizes are resized.
     pub model_width: u32,
     pub model_height: u32,
+    /// The model reads odometry (`odometry_conditioning`): requests must carry it.
+    pub odometry_required: bool,
 }
 
 /// A validated request, frames decoded and resized to the model's resolution.
@@ -38,6 +41,8 @@ pub struct PlanJob {
     pub return_future_frames: bool,
     pub episode_id: String,
     pub step: u32,
+    /// The request's odometry, range-checked (None when it sent none).
+    pub odometry: Option<Odometry>,
 }
 
 /// The sampler seed used when a request gives none: a hash of the episode id
@@ -98,6 +103,16 @@ pub fn validate(request: PlanRequest, limits: &Limits) -> Result<PlanJob, PlanEr
         let image = decode_frame(frame, &field, limits.max_frame_side)?;
         frames.push(resize_to_model(image, limits.model_width, limits.model_height));
     }
+    let odometry = match &request.odometry {
+        Some(o) => Some(Odometry::from_wire(o, "odometry").map_err(|e| PlanError::invalid(e.field, e.problem))?),
+        None if limits.odometry_required => {
+            return Err(PlanError::invalid(
+                "odometry",
+                "required: the model was trained with odometry_conditioning (InfoResponse.odometry_conditioning); send the distance flown and yaw turned since the episode started",
+            ))
+        }
+        None => None,
+    };
     let seed = options.seed.unwrap_or_else(|| default_seed(&request.episode_id, request.step));
     Ok(PlanJob {
         instruction: instruction.to_string(),
@@ -107,13 +122,14 @@ pub fn validate(request: PlanRequest, limits: &Limits) -> Result<PlanJob, PlanEr
         return_future_frames: options.return_future_frames,
         episode_id: request.episode_id,
         step: request.step,
+        odometry,
     })
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use worldfly_proto::v1::{Frame, FrameEncoding, PlanOptions};
+    use worldfly_proto::v1::{self, Frame, FrameEncoding, PlanOptions};
 
     fn limits() -> Limits {
         Limits {
@@ -124,6 +140,7 @@ mod tests {
             max_denoising_steps: 100,
             model_width: 8,
             model_height: 8,
+            odometry_required: false,
         }
     }
 
@@ -138,6 +155,7 @@ mod tests {
             options: None,
             episode_id: "ep".into(),
             step: 2,
+            odometry: None,
         }
     }
 
@@ -176,5 +194,19 @@ mod tests {
         let mut r = request();
         r.frames[1].data.pop();
         assert_eq!(field(r), "frames[1].data");
+        let odometry = |distance_m| Some(v1::Odometry { distance_m, turned_deg: 30.0 });
+        assert_eq!(field(PlanRequest { odometry: odometry(-3.0), ..request() }), "odometry.distance_m");
+    }
+
+    #[test]
+    fn odometry_is_required_only_by_a_model_trained_with_it() {
+        let needs = Limits { odometry_required: true, ..limits() };
+        match validate(request(), &needs) {
+            Err(PlanError::InvalidArgument { field, .. }) => assert_eq!(field, "odometry"),
+            other => panic!("expected InvalidArgument, got {other:?}"),
+        }
+        let with = PlanRequest { odometry: Some(v1::Odometry { distance_m: 42.0, turned_deg: 90.0 }), ..request() };
+        assert_eq!(validate(with.clone(), &needs).unwrap().odometry, Some(Odometry { distance_m: 42.0, turned_deg: 90.0 }));
+        assert_eq!(validate(request(), &limits()).unwrap().odometry, None);
     }
 }

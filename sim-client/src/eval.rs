@@ -23,6 +23,7 @@ use std::sync::Arc;
 
 use image::RgbImage;
 use worldfly_proto::action::{decode_action, Primitive};
+use worldfly_proto::Odometry;
 
 use crate::episodes::Episode;
 use crate::metrics::{EndedBy, EpisodeRecord, ModelInfo, Summary, DEFAULT_SUCCESS_RADIUS};
@@ -111,6 +112,11 @@ impl<'a> EpisodeRunner<'a> {
     }
     pub fn yaws(&self) -> &[f64] {
         &self.yaws
+    }
+    /// Distance flown and yaw turned so far, over the same pose track the
+    /// trainer reads from an episode's `pos` / `yaw`.
+    pub fn odometry(&self) -> Odometry {
+        Odometry::from_poses(&self.positions, &self.yaws)
     }
 
     /// Execute the first action of `chunk`. Returns the end reason once the
@@ -404,6 +410,27 @@ mod tests {
         assert_eq!(r.steps, 3);
         assert_eq!(r.ended_by, EndedBy::Stop);
         assert_eq!(r.positions.len(), 3);
+    }
+
+    /// The odometry sent to the server while replaying the expert equals
+    /// what the trainer computes from the exported record's `pos` / `yaw`
+    /// at every step: training and closed loop read progress alike.
+    #[test]
+    fn closed_loop_odometry_matches_the_exported_expert_poses() {
+        let world = Boxes(vec![]);
+        let kin = Kinematics::new(&world, 1.0);
+        use Primitive::*;
+        let ep = episode(vec![Forward9m, TurnLeft30, TurnLeft30, Up3m, Forward6m, TurnRight30, Left3m, Stop], [30.0, 20.0, 13.0]);
+        let record = crate::datagen::OpenFlyEpisode::from_episode(&ep);
+        let mut runner = EpisodeRunner::new(&ep, kin, None, EvalConfig::default());
+        for (t, &action) in ep.expert_actions.iter().enumerate() {
+            let want = Odometry::from_poses(&record.pos[..=t], &record.yaw[..=t]);
+            assert_eq!(runner.odometry(), want, "step {t}");
+            runner.apply(&ActionChunk::Primitives(vec![action]));
+        }
+        let last = runner.odometry();
+        assert!((last.distance_m - (9.0 + 3.0 + 6.0 + 3.0)).abs() < 1e-4, "{last:?}");
+        assert!((last.turned_deg - 90.0).abs() < 1e-3, "{last:?}");
     }
 
     #[test]

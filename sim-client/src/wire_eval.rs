@@ -321,6 +321,8 @@ fn play_episode(
         // One request per consensus sample, differing only in the sampler
         // seed, all in flight at once so that the server batches them.
         let frames: Vec<_> = history.iter().map(|f| rgb8_frame(f)).collect();
+        // Always sent: read by models trained with odometry_conditioning, ignored by the others.
+        let odometry = Some(runner.odometry().to_wire());
         let requests: Vec<PlanRequest> = (0..settings.consensus.max(1))
             .map(|j| PlanRequest {
                 instruction: episode.instruction.clone(),
@@ -332,6 +334,7 @@ fn play_episode(
                 }),
                 episode_id: episode.id.clone(),
                 step: u32::try_from(step).unwrap_or(u32::MAX),
+                odometry,
             })
             .collect();
         let responses = rt.block_on(pool.plan_all(&mut lease, &requests))?;

@@ -30,6 +30,7 @@ async fn the_bundled_model_loads_and_plans() {
             options: Some(PlanOptions { denoising_steps: Some(4), return_future_frames: true, seed: Some(3) }),
             episode_id: "bundled".into(),
             step: 0,
+            odometry: None,
         })
         .await
         .unwrap()

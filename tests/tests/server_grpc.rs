@@ -5,7 +5,7 @@
 use std::time::Duration;
 
 use tonic::{Code, Request};
-use worldfly_proto::v1::{Frame, FrameEncoding, InfoRequest, PlanOptions, PlanRequest};
+use worldfly_proto::v1::{Frame, FrameEncoding, InfoRequest, Odometry, PlanOptions, PlanRequest};
 use worldfly_tests::{client, health_status, rgb8_frames, start_server, tiny_model_dir, ServingStatus};
 
 fn request(frames: Vec<Frame>) -> PlanRequest {
@@ -15,6 +15,7 @@ fn request(frames: Vec<Frame>) -> PlanRequest {
         options: Some(PlanOptions { denoising_steps: Some(2), return_future_frames: false, seed: Some(1) }),
         episode_id: "test-episode".into(),
         step: 0,
+        odometry: None,
     }
 }
 
@@ -111,6 +112,9 @@ async fn every_bad_input_is_invalid_argument_naming_the_field_and_the_server_kee
         r.options.as_mut().unwrap().denoising_steps = Some(steps);
         cases.push(("options.denoising_steps", r));
     }
+    // Odometry is optional for this model, but what is sent must be sane.
+    cases.push(("odometry.distance_m", PlanRequest { odometry: Some(Odometry { distance_m: f32::NAN, turned_deg: 0.0 }), ..good.clone() }));
+    cases.push(("odometry.turned_deg", PlanRequest { odometry: Some(Odometry { distance_m: 3.0, turned_deg: -30.0 }), ..good.clone() }));
     for (field, r) in cases {
         let status = c.plan(r).await.expect_err(field);
         assert_eq!(status.code(), Code::InvalidArgument, "{field}: {status:?}");
@@ -285,4 +289,30 @@ async fn action_noise_scale_flag_is_reported_and_applied() {
     let server = worldfly_server::start(args).await.expect("binds");
     let err = server.ready().await.unwrap_err().to_string();
     assert!(err.contains("--action-noise-scale") && err.contains(">= 0"), "{err}");
+}
+
+/// A model trained with `odometry_conditioning` says so in Info, refuses a
+/// Plan without odometry (naming the field), and plans by the odometry sent.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_odometry_model_requires_odometry_and_answers_by_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = worldfly_model::WorldFlyConfig { odometry_conditioning: true, ..worldfly_model::WorldFlyConfig::tiny() };
+    worldfly_model::plan::WorldFly::write_untrained(dir.path(), cfg, 7).unwrap();
+    let server = start_server(dir.path(), |_| {}).await;
+    let mut c = client(server.grpc_addr).await;
+    assert!(c.info(InfoRequest {}).await.unwrap().into_inner().odometry_conditioning);
+    let bare = request(rgb8_frames(32, 32, 3));
+    let status = c.plan(bare.clone()).await.expect_err("no odometry");
+    assert_eq!(status.code(), Code::InvalidArgument, "{status:?}");
+    assert!(status.message().starts_with("odometry:"), "{:?}", status.message());
+    let flown = |distance_m| PlanRequest { odometry: Some(Odometry { distance_m, turned_deg: 90.0 }), ..bare.clone() };
+    let near = c.plan(flown(10.0)).await.unwrap().into_inner();
+    let far = c.plan(flown(160.0)).await.unwrap().into_inner();
+    assert_eq!(near.actions.len(), 4);
+    assert_ne!(near.actions, far.actions, "the odometry must reach the plan");
+    assert_eq!(c.plan(flown(10.0)).await.unwrap().into_inner().actions, near.actions);
+    // A model without the option reports false.
+    let plain = tiny_model_dir();
+    let server = start_server(plain.path(), |_| {}).await;
+    assert!(!client(server.grpc_addr).await.info(InfoRequest {}).await.unwrap().into_inner().odometry_conditioning);
 }

@@ -51,6 +51,7 @@ fn main() -> anyhow::Result<()> {
         history: Tensor::randn(0f32, 1f32, (batch, cfg.history_length, c, lh, lw), &dev)?,
         future: Some(Tensor::randn(0f32, 1f32, (batch, cfg.chunk_length, c, lh, lw), &dev)?),
         actions: Tensor::randn(0f32, 1f32, (batch, cfg.chunk_length, 8), &dev)?,
+        odometry: cfg.odometry_conditioning.then(|| Tensor::ones((batch, 2), DType::F32, &dev)).transpose()?,
     };
     let flops = cfg.dual_branch().matmul_flops_per_step(batch, 24);
     println!("denoiser matmul FLOPs per forward at batch {batch}: {:.2} GFLOP (x3 for fwd+bwd)", flops / 1e9);

@@ -37,6 +37,7 @@ use rand_chacha::ChaCha8Rng;
 use serde_json::Value;
 use sha2::{Digest, Sha256};
 use worldfly_proto::action::{decode_action, Primitive};
+use worldfly_proto::Odometry;
 
 use crate::error::{Result, TrainerError};
 
@@ -60,6 +61,17 @@ pub struct Episode {
     /// `expert_from`: the first step that is a training sample (0 except in
     /// takeover episodes).
     pub sample_from: usize,
+    /// `pos` (metres) and `yaw` (radians) before every action, when the
+    /// record has them: the source of the odometry that
+    /// `--odometry-conditioning` feeds the model.
+    pub poses: Option<PoseTrack>,
+}
+
+/// The UAV's pose before each action of an episode.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PoseTrack {
+    pub positions: Vec<[f64; 3]>,
+    pub yaws: Vec<f64>,
 }
 
 impl Episode {
@@ -168,6 +180,38 @@ fn read_records(path: &Path) -> Result<Vec<Value>> {
         },
         _ => Err(TrainerError::dataset(path, "expected an array of episodes")),
     }
+}
+
+/// `pos` / `yaw` of a record: both absent (None) or both arrays of one
+/// entry per action, `pos` of `[x, y, z]` numbers.
+fn parse_poses(rec: &Value, actions: usize) -> std::result::Result<Option<PoseTrack>, String> {
+    let (pos, yaw) = match (rec.get("pos"), rec.get("yaw")) {
+        (None, None) => return Ok(None),
+        (Some(p), Some(y)) => (p, y),
+        (Some(_), None) => return Err("`pos` without `yaw`".into()),
+        (None, Some(_)) => return Err("`yaw` without `pos`".into()),
+    };
+    let list = |v: &Value, name: &str| -> std::result::Result<Vec<Value>, String> {
+        let a = v.as_array().ok_or_else(|| format!("`{name}` is not an array"))?;
+        if a.len() != actions {
+            return Err(format!("`{name}` has {} entries for {actions} actions", a.len()));
+        }
+        Ok(a.clone())
+    };
+    let positions = list(pos, "pos")?
+        .iter()
+        .enumerate()
+        .map(|(i, p)| {
+            let xyz: Vec<f64> = p.as_array().map(|a| a.iter().filter_map(Value::as_f64).collect()).unwrap_or_default();
+            <[f64; 3]>::try_from(xyz).map_err(|_| format!("`pos[{i}]` is not [x, y, z]"))
+        })
+        .collect::<std::result::Result<Vec<_>, _>>()?;
+    let yaws = list(yaw, "yaw")?
+        .iter()
+        .enumerate()
+        .map(|(i, y)| y.as_f64().filter(|v| v.is_finite()).ok_or_else(|| format!("`yaw[{i}]` is not a number")))
+        .collect::<std::result::Result<Vec<_>, _>>()?;
+    Ok(Some(PoseTrack { positions, yaws }))
 }
 
 fn parse_action(v: &Value) -> Option<Primitive> {
@@ -299,7 +343,8 @@ impl Dataset {
                 hasher.update(f.strip_prefix(root).unwrap_or(f).to_string_lossy().as_bytes());
                 hasher.update(len.to_le_bytes());
             }
-            episodes.push(Episode { id, instruction, actions, first_frame: total_frames, frames, sample_from });
+            let poses = parse_poses(rec, actions.len()).map_err(|e| TrainerError::dataset(&index_file, format!("{what}: {e}")))?;
+            episodes.push(Episode { id, instruction, actions, first_frame: total_frames, frames, sample_from, poses });
             total_frames += episodes.last().map(|e| e.frames.len()).unwrap_or(0);
         }
         Ok(Self { root: root.to_path_buf(), index_file, episodes, total_frames, fingerprint: hex::encode(hasher.finalize()) })
@@ -340,6 +385,21 @@ impl Dataset {
     /// Every instruction (the tokenizer's corpus).
     pub fn instructions(&self) -> Vec<String> {
         self.episodes.iter().map(|e| e.instruction.clone()).collect()
+    }
+
+    /// The odometry at a sample's step: distance flown and yaw turned over
+    /// the episode's poses `0 ..= t` (`worldfly_proto::Odometry::from_poses`,
+    /// the function the sim-client applies to its UAV's poses).
+    pub fn odometry(&self, s: SampleRef) -> Result<Odometry> {
+        let ep = self
+            .episodes
+            .get(s.episode as usize)
+            .ok_or_else(|| TrainerError::dataset(&self.root, format!("no episode {}", s.episode)))?;
+        let track = ep.poses.as_ref().ok_or_else(|| {
+            TrainerError::dataset(&self.index_file, format!("episode {}: no `pos` / `yaw` arrays, which --odometry-conditioning needs", ep.id))
+        })?;
+        let end = (s.t as usize + 1).min(track.positions.len());
+        Ok(Odometry::from_poses(&track.positions[..end], &track.yaws[..end]))
     }
 
     /// The parts of a sample.
@@ -454,7 +514,22 @@ mod tests {
             frames: (0..frames).map(|i| PathBuf::from(format!("{i}.png"))).collect(),
             first_frame: 100,
             sample_from: 0,
+            poses: None,
         }
+    }
+
+    #[test]
+    fn poses_are_read_per_action_and_bad_ones_are_named() {
+        let rec = |pos: Value, yaw: Value| serde_json::json!({ "pos": pos, "yaw": yaw });
+        let good = parse_poses(&rec(serde_json::json!([[0, 0, 5], [0, 3, 5.5]]), serde_json::json!([0, 0.5])), 2).unwrap().unwrap();
+        assert_eq!(good.positions, vec![[0.0, 0.0, 5.0], [0.0, 3.0, 5.5]]);
+        assert_eq!(good.yaws, vec![0.0, 0.5]);
+        assert_eq!(parse_poses(&serde_json::json!({}), 2).unwrap(), None);
+        let err = |pos: Value, yaw: Value| parse_poses(&rec(pos, yaw), 2).unwrap_err();
+        assert!(err(serde_json::json!([[0, 0, 5]]), serde_json::json!([0, 0])).contains("`pos` has 1 entries for 2 actions"));
+        assert!(err(serde_json::json!([[0, 0, 5], [0, 3]]), serde_json::json!([0, 0])).contains("`pos[1]`"));
+        assert!(err(serde_json::json!([[0, 0, 5], [0, 3, 5]]), serde_json::json!([0, "x"])).contains("`yaw[1]`"));
+        assert!(parse_poses(&serde_json::json!({ "pos": [[0, 0, 5], [0, 3, 5]] }), 2).unwrap_err().contains("without `yaw`"));
     }
 
     #[test]

@@ -163,6 +163,15 @@ struct Args {
     /// reads it [default: off, the paper's model].
     #[arg(long)]
     history_conditioning: bool,
+    /// Add the UAV's odometry (distance flown and yaw turned since the
+    /// episode started, from the episodes' `pos` / `yaw`) to the same adaLN
+    /// conditioning through a sinusoid + MLP, as tau enters: the progress
+    /// along the instruction ("about 175 meters") that three frames cannot
+    /// show. Every Plan to the served model must then carry odometry
+    /// (sim-client sends it). Recorded in config.json and the checkpoints
+    /// [default: off, the paper's model].
+    #[arg(long)]
+    odometry_conditioning: bool,
     /// Testing aid: stop abruptly after this many updates (no checkpoint, no
     /// model directory), as a kill -9 would.
     #[arg(long, hide = true)]
@@ -214,6 +223,7 @@ fn main() -> anyhow::Result<()> {
         action_prediction: a.action_prediction,
         pooled_text: a.pooled_text,
         history_conditioning: a.history_conditioning,
+        odometry_conditioning: a.odometry_conditioning,
         halt_after_step: a.halt_after_step,
         progress: !a.no_progress,
     };

@@ -34,6 +34,7 @@ use crate::cache::{self, LatentStore};
 use crate::checkpoint;
 use worldfly_model::preprocess::rgb8_to_tensor;
 use crate::data::{load_frame, rng_for, BatchSampler, DataCursor, Dataset, SampleRef, Stream};
+use worldfly_proto::ODOMETRY_FEATURES;
 use crate::error::{Result, TrainerError};
 use crate::init::seeded_var_builder;
 use crate::optim::{clip_grad_norm, AdamW, AdamWConfig, LrSchedule};
@@ -142,6 +143,13 @@ pub struct RunConfig {
     /// Recorded in config.json and in every checkpoint.
     #[serde(default)]
     pub history_conditioning: bool,
+    /// `--odometry-conditioning`: condition every adaLN on the odometry
+    /// (distance flown, yaw turned) at each sample's step too
+    /// (`WorldFlyConfig::odometry_conditioning`), computed from the
+    /// episodes' `pos` / `yaw`. Recorded in config.json and in every
+    /// checkpoint.
+    #[serde(default)]
+    pub odometry_conditioning: bool,
     /// Test hook simulating `kill -9`: stop right after this many updates,
     /// with no checkpoint and no model directory.
     pub halt_after_step: Option<u64>,
@@ -188,6 +196,9 @@ pub struct TrainState {
     /// Whether the adaLNs read the flattened history (checkpoints before 19 Dec: no).
     #[serde(default)]
     pub history_conditioning: bool,
+    /// Whether the adaLNs read the odometry (checkpoints before 20 Dec: no).
+    #[serde(default)]
+    pub odometry_conditioning: bool,
 }
 
 fn default_lambda_action() -> f64 {
@@ -310,8 +321,12 @@ pub(crate) fn make_batch(p: &Prepared, samples: &[SampleRef], cfg: &WorldFlyConf
     let mut fut = Vec::with_capacity(samples.len());
     let mut chunks = Vec::with_capacity(samples.len());
     let mut toks = Vec::with_capacity(samples.len());
+    let mut odometry = Vec::with_capacity(samples.len() * ODOMETRY_FEATURES);
     for s in samples {
         let parts = p.ds.parts(*s, cfg.history_length, cfg.chunk_length)?;
+        if cfg.odometry_conditioning {
+            odometry.extend(p.ds.odometry(*s)?.features());
+        }
         hist.push(parts.history);
         fut.push(parts.future);
         chunks.push(parts.actions);
@@ -321,7 +336,12 @@ pub(crate) fn make_batch(p: &Prepared, samples: &[SampleRef], cfg: &WorldFlyConf
     let history = p.latents.gather(&hist, device)?;
     let future = if cfg.variant.has_world_branch() { Some(p.latents.gather(&fut, device)?) } else { None };
     let actions = cfg.action_normalizer.targets_tensor(&chunks, device)?;
-    Ok(Batch { ids, mask, targets: FlowTargets { history, future, actions }, chunks, future_frames: fut })
+    let odometry = if cfg.odometry_conditioning {
+        Some(Tensor::from_vec(odometry, (samples.len(), ODOMETRY_FEATURES), device)?)
+    } else {
+        None
+    };
+    Ok(Batch { ids, mask, targets: FlowTargets { history, future, actions, odometry }, chunks, future_frames: fut })
 }
 
 /// Scalars of one loss evaluation.
@@ -356,6 +376,7 @@ pub fn run(rc: &RunConfig, device: &Device) -> Result<RunSummary> {
     }
     cfg.pooled_text |= rc.pooled_text;
     cfg.history_conditioning |= rc.history_conditioning;
+    cfg.odometry_conditioning |= rc.odometry_conditioning;
     cfg.validate()?;
     let CodecConfig::ConvVae(vae_cfg) = cfg.codec.clone() else {
         return Err(TrainerError::config(
@@ -650,6 +671,8 @@ fn train_policy(
             expect("pooled_text", state.pooled_text == cfg.pooled_text, pooled_flag.into())?;
             let history_flag = if state.history_conditioning { "--history-conditioning" } else { "no --history-conditioning" };
             expect("history_conditioning", state.history_conditioning == cfg.history_conditioning, history_flag.into())?;
+            let odometry_flag = if state.odometry_conditioning { "--odometry-conditioning" } else { "no --odometry-conditioning" };
+            expect("odometry_conditioning", state.odometry_conditioning == cfg.odometry_conditioning, odometry_flag.into())?;
             load_into_varmap(&policy.varmap, &dir.join("model.safetensors"), device)?;
             let moments = candle_core::safetensors::load(dir.join("optimizer.safetensors"), device)
                 .map_err(|e| TrainerError::corrupt(dir, format!("unreadable optimizer.safetensors: {e}")))?;
@@ -709,6 +732,7 @@ fn train_policy(
             action_prediction: cfg.action_prediction,
             pooled_text: cfg.pooled_text,
             history_conditioning: cfg.history_conditioning,
+            odometry_conditioning: cfg.odometry_conditioning,
         };
         checkpoint::write(&ckpt_root, step, rc.keep_checkpoints, |d| {
             mckpt::save_varmaps(&d.join("model.safetensors"), &[&policy.varmap])?;

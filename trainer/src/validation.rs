@@ -109,7 +109,7 @@ pub(crate) fn validate(
         let loss = flow_matching_loss(&policy.denoiser, &text_ctx, &batch.targets, &noise, cfg.lambda_action, cfg.action_prediction)?;
         loss_sum += scalar(&loss.total)?;
         batches += 1;
-        let hist = policy.denoiser.prepare_history(&batch.targets.history)?;
+        let hist = policy.denoiser.prepare_observation(&batch.targets.history, batch.targets.odometry.as_ref())?;
         let world_noise = batch.targets.future.as_ref().map(|f| worldfly_model::flow::seeded_normal(&mut rng, f.dims(), device)).transpose()?;
         let action_noise = worldfly_model::flow::seeded_normal(&mut rng, batch.targets.actions.dims(), device)?;
         let sample = euler_sample(&policy.denoiser, &hist, &text_ctx, world_noise, action_noise, rc.val_denoise_steps.max(1), cfg.action_prediction)?;

@@ -62,6 +62,7 @@ fn short_run_lowers_the_loss_and_writes_a_complete_model_dir() {
             denoising_steps: Some(4),
             seed: 1,
             return_future_frames: true,
+            odometry: None,
         }])
         .expect("plan");
     assert_eq!(plans[0].actions.len(), 4);
@@ -270,6 +271,13 @@ fn pooled_text_adds_the_instruction_map_and_is_checked_on_resume() {
 fn history_conditioning_adds_the_frames_map_and_is_checked_on_resume() {
     global_conditioning_is_trained_recorded_and_checked("history_conditioning", "history_pool", |rc, on| rc.history_conditioning = on, |m| {
         m.config().history_conditioning
+    });
+}
+
+#[test]
+fn odometry_conditioning_adds_the_odometry_mlp_and_is_checked_on_resume() {
+    global_conditioning_is_trained_recorded_and_checked("odometry_conditioning", "odometry_fc1", |rc, on| rc.odometry_conditioning = on, |m| {
+        m.config().odometry_conditioning
     });
 }
 

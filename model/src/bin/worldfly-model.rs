@@ -27,6 +27,10 @@ use worldfly_model::text::{T5TextEncoder, TokenizedInstruction};
 use worldfly_model::transformer::DualBranchTransformer;
 use worldfly_model::{FrameInput, Instruction, PlanInput, Rgb8Image, Variant, WorldFly, WorldFlyConfig};
 use worldfly_proto::action::Primitive;
+use worldfly_proto::Odometry;
+
+/// Odometry of the bench requests (read only by models with odometry_conditioning).
+const BENCH_ODOMETRY: Odometry = Odometry { distance_m: 60.0, turned_deg: 90.0 };
 
 #[derive(Parser)]
 #[command(about = "WorldFly model presets: parameter counts and CPU benchmarks")]
@@ -237,6 +241,7 @@ fn bench(preset: &str, variant: &str, iters: usize, batch: usize) -> Result<()> 
         denoising_steps: Some(steps),
         seed: 1,
         return_future_frames: frames,
+        odometry: Some(BENCH_ODOMETRY),
     };
 
     // One denoiser evaluation at batch 1 and at `batch`.
@@ -250,7 +255,8 @@ fn bench(preset: &str, variant: &str, iters: usize, batch: usize) -> Result<()> 
         let mask = Tensor::ones((b, text.tokens), DType::F32, &dev)?;
         let tctx = tm.prepare_text(&hidden, &mask)?;
         let hist = Tensor::stack(&history.iter().map(|z| z.0.clone()).collect::<Vec<_>>(), 0)?.unsqueeze(0)?.repeat((b, 1, 1, 1, 1))?;
-        let hctx = tm.prepare_history(&hist)?;
+        let odometry = Tensor::new(&[BENCH_ODOMETRY.features()], &dev)?.repeat((b, 1))?;
+        let hctx = tm.prepare_observation(&hist, Some(&odometry))?;
         let mut rng = ChaCha8Rng::seed_from_u64(0);
         let fut = seeded_normal(&mut rng, &[b, cfg.chunk_length, cfg.latent_channels, cfg.latent_height, cfg.latent_width], &dev)?;
         let act = seeded_normal(&mut rng, &[b, cfg.chunk_length, cfg.action_dim], &dev)?;
@@ -315,6 +321,7 @@ fn bench(preset: &str, variant: &str, iters: usize, batch: usize) -> Result<()> 
         history: seeded_normal(&mut rng, &[batch, cfg.history_length, c, lh, lw], &dev)?,
         future: cfg.variant.has_world_branch().then(|| seeded_normal(&mut rng, &[batch, cfg.chunk_length, c, lh, lw], &dev)).transpose()?,
         actions: ActionNormalizer::from_table().targets_tensor(&vec![vec![Primitive::Forward3m; cfg.chunk_length]; batch], &dev)?,
+        odometry: Some(Tensor::new(&[BENCH_ODOMETRY.features()], &dev)?.repeat((batch, 1))?),
     };
     let t = time_it(iters.min(3), || {
         let e = t5.forward(&ids, &mask)?;
@@ -355,6 +362,7 @@ fn plan_once(dir: &std::path::Path, steps: Option<usize>) -> Result<()> {
         denoising_steps: steps,
         seed: 1,
         return_future_frames: true,
+        odometry: Some(BENCH_ODOMETRY),
     };
     let t = Instant::now();
     let out = model.plan(std::slice::from_ref(&input))?.pop().context("no plan output")?;

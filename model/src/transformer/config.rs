@@ -104,6 +104,11 @@ pub struct DualBranchConfig {
     /// view of the frames next to their patch tokens, like Diffusion
     /// Policy's FiLM conditioning on the observation. Off in the paper.
     pub history_conditioning: bool,
+    /// Add an MLP of the sinusoidal embeddings of the odometry (distance
+    /// flown, yaw turned: `worldfly_proto::Odometry::features`) to the same
+    /// adaLN conditioning of both branches, the way tau enters: the progress
+    /// along the instruction that three frames cannot show. Off in the paper.
+    pub odometry_conditioning: bool,
 }
 
 impl DualBranchConfig {

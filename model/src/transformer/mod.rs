@@ -23,6 +23,11 @@
 //!   added the same way: a global view of the frames, which shows the
 //!   motion between them at once (Diffusion Policy conditions its denoiser
 //!   on the observation through FiLM); the patch tokens are unchanged.
+//!   With `odometry_conditioning` (not the paper's), the UAV's odometry
+//!   (distance flown, yaw turned since the episode started) enters the same
+//!   sum through its own sinusoid + MLP, the way tau does: the progress
+//!   along the instruction ("about 175 metres") that three frames cannot
+//!   show.
 //! * **Layers**: `num_layers` layers; layer i (1-based) with i % N == 0 is a
 //!   Dual-Branch Coupling Block (see [`blocks`]), the others are Instruction
 //!   Attention Blocks. The `no-coupling` variant builds the coupling layers
@@ -43,6 +48,7 @@ use candle_nn::VarBuilder;
 
 use attention::{linear, table, KeyValues, Linear, PlainNorm};
 use blocks::{modulate, BranchBlock};
+use worldfly_proto::ODOMETRY_FEATURES;
 pub use config::{DualBranchConfig, Variant};
 
 /// Sinusoidal embedding of tau in [0, 1] (scaled by 1000 like DiT's integer
@@ -54,6 +60,18 @@ pub fn timestep_embedding(tau: &Tensor, dim: usize) -> Result<Tensor> {
     let freqs = Tensor::from_vec(freqs, (1, half), device)?;
     let args = (tau.to_dtype(DType::F32)? * 1000.0)?.unsqueeze(1)?.broadcast_mul(&freqs)?;
     Tensor::cat(&[args.cos()?, args.sin()?], D::Minus1)
+}
+
+/// Sinusoids of the odometry features `[B, ODOMETRY_FEATURES]` (metres,
+/// degrees) -> `[B, ODOMETRY_FEATURES * dim]`, each feature embedded like
+/// tau but unscaled: periods from 2 pi metres (degrees) to ~63 km, so a few
+/// metres and a whole street both show.
+pub fn odometry_embedding(odometry: &Tensor, dim: usize) -> Result<Tensor> {
+    let (_, n) = odometry.dims2()?;
+    let per_feature = (0..n)
+        .map(|i| timestep_embedding(&(odometry.narrow(1, i, 1)?.squeeze(1)? / 1000.0)?, dim))
+        .collect::<Result<Vec<_>>>()?;
+    Tensor::cat(&per_feature, D::Minus1)
 }
 
 /// `[B, F, C, h, w]` -> `[B, F * (h/p) * (w/p), C p p]`, frame-major then row, column.
@@ -114,6 +132,8 @@ struct TimeEmbedding {
     text_pool: Option<Linear>,
     /// `L_h C h w -> width` map of the flattened history (`history_conditioning`).
     history_pool: Option<Linear>,
+    /// MLP of the odometry's sinusoids (`odometry_conditioning`).
+    odometry: Option<(Linear, Linear)>,
     dim: usize,
 }
 
@@ -125,19 +145,35 @@ impl TimeEmbedding {
             fc2: linear(width, width, true, vb.pp("fc2"))?,
             text_pool: optional(cfg.pooled_text, cfg.text_dim, "text_pool")?,
             history_pool: optional(cfg.history_conditioning, cfg.flat_history_len(), "history_pool")?,
+            odometry: if cfg.odometry_conditioning {
+                Some((
+                    linear(ODOMETRY_FEATURES * cfg.time_embed_dim, width, true, vb.pp("odometry_fc1"))?,
+                    linear(width, width, true, vb.pp("odometry_fc2"))?,
+                ))
+            } else {
+                None
+            },
             dim: cfg.time_embed_dim,
         })
     }
 
-    /// `silu(MLP(sinusoid(tau)) [+ W_t pooled_text] [+ W_h flat_history])`,
-    /// `[B, D]`: the conditioning every adaLN reads.
-    fn forward(&self, tau: &Tensor, pooled_text: &Tensor, flat_history: &Tensor) -> Result<Tensor> {
+    /// `silu(MLP(sinusoid(tau)) [+ W_t pooled_text] [+ W_h flat_history]
+    /// [+ MLP(sinusoid(odometry))])`, `[B, D]`: the conditioning every adaLN
+    /// reads.
+    fn forward(&self, tau: &Tensor, pooled_text: &Tensor, history: &HistoryContext) -> Result<Tensor> {
+        let flat_history = &history.flat;
         let mut t = self.fc2.forward(&self.fc1.forward(&timestep_embedding(tau, self.dim)?)?.silu()?)?;
         if let Some(p) = &self.text_pool {
             t = (t + p.forward(pooled_text)?)?;
         }
         if let Some(p) = &self.history_pool {
             t = (t + p.forward(flat_history)?)?;
+        }
+        if let Some((fc1, fc2)) = &self.odometry {
+            let odometry = history.odometry.as_ref().ok_or_else(|| {
+                candle_core::Error::Msg("odometry is required by a model with odometry_conditioning".into())
+            })?;
+            t = (t + fc2.forward(&fc1.forward(&odometry_embedding(odometry, self.dim)?)?.silu()?)?)?;
         }
         t.silu()
     }
@@ -215,12 +251,14 @@ impl TextContext {
 }
 
 /// The clean history, embedded once per request: `[B, L_h * T, D]` per
-/// branch, and flattened (`[B, L_h C h w]`) for `history_conditioning`.
+/// branch, flattened (`[B, L_h C h w]`) for `history_conditioning`, and the
+/// odometry features (`[B, ODOMETRY_FEATURES]`) for `odometry_conditioning`.
 #[derive(Debug, Clone)]
 pub struct HistoryContext {
     world: Option<Tensor>,
     action: Tensor,
     flat: Tensor,
+    odometry: Option<Tensor>,
 }
 
 /// Velocities predicted by one forward pass.
@@ -327,8 +365,17 @@ impl DualBranchTransformer {
         Ok(TextContext { layers, bias, pooled })
     }
 
-    /// Embeds the clean history latents `[B, L_h, C, h, w]` for both branches.
+    /// Embeds the clean history latents `[B, L_h, C, h, w]` for both
+    /// branches (no odometry: see [`Self::prepare_observation`]).
     pub fn prepare_history(&self, history: &Tensor) -> Result<HistoryContext> {
+        self.prepare_observation(history, None)
+    }
+
+    /// [`Self::prepare_history`] with the odometry features `[B,
+    /// ODOMETRY_FEATURES]` that `odometry_conditioning` reads (ignored by a
+    /// model without it; its absence is an error in [`Self::forward`] of a
+    /// model with it).
+    pub fn prepare_observation(&self, history: &Tensor, odometry: Option<&Tensor>) -> Result<HistoryContext> {
         let cfg = &self.cfg;
         let patches = patchify(history, cfg.patch_size)?;
         let world = match &self.world {
@@ -340,7 +387,17 @@ impl DualBranchTransformer {
         };
         let pos = self.action.history_pos.frames(0, cfg.history_length)?;
         let action = self.action.history_embed.forward(&patches)?.broadcast_add(&pos)?;
-        Ok(HistoryContext { world, action, flat: history.flatten_from(1)? })
+        let odometry = match odometry {
+            Some(o) if cfg.odometry_conditioning => {
+                let want = [history.dim(0)?, ODOMETRY_FEATURES];
+                if o.dims() != want {
+                    candle_core::bail!("odometry features {:?}, expected {want:?}", o.dims());
+                }
+                Some(o.to_dtype(DType::F32)?)
+            }
+            _ => None,
+        };
+        Ok(HistoryContext { world, action, flat: history.flatten_from(1)?, odometry })
     }
 
     /// One denoiser evaluation. `noisy_future`: `[B, K, C, h, w]` (required
@@ -365,7 +422,7 @@ impl DualBranchTransformer {
                 })?;
                 let pos = stem.pos.frames(cfg.history_length, cfg.chunk_length)?;
                 let fut = stem.patch_embed.forward(&patchify(future, cfg.patch_size)?)?.broadcast_add(&pos)?;
-                (Some(Tensor::cat(&[hist, &fut], 1)?), Some(stem.time.forward(tau, &text.pooled, &history.flat)?))
+                (Some(Tensor::cat(&[hist, &fut], 1)?), Some(stem.time.forward(tau, &text.pooled, history)?))
             }
             _ => (None, None),
         };
@@ -373,7 +430,7 @@ impl DualBranchTransformer {
         // Action branch input: [projected clean history ; noised action] tokens.
         let acts = self.action.action_embed.forward(noisy_actions)?.broadcast_add(&self.action.action_pos)?;
         let mut x_a = Tensor::cat(&[&history.action, &acts], 1)?;
-        let t_a = self.action.time.forward(tau, &text.pooled, &history.flat)?;
+        let t_a = self.action.time.forward(tau, &text.pooled, history)?;
 
         for (layer, (text_w, text_a)) in self.layers.iter().zip(&text.layers) {
             let m_a = layer.action.modulation(&t_a)?;
@@ -446,12 +503,13 @@ impl DualBranchConfig {
         n
     }
 
-    /// The pooled-instruction and flattened-history maps of one branch's
-    /// time embedding (0 when off).
+    /// The pooled-instruction, flattened-history and odometry maps of one
+    /// branch's time embedding (0 when off).
     fn global_conditioning_params(&self, width: usize) -> usize {
         let l = Self::linear_params;
         (if self.pooled_text { l(self.text_dim, width) } else { 0 })
             + (if self.history_conditioning { l(self.flat_history_len(), width) } else { 0 })
+            + (if self.odometry_conditioning { l(ODOMETRY_FEATURES * self.time_embed_dim, width) + l(width, width) } else { 0 })
     }
 
     /// Parameters of the world-model branch (stem, head and its half of every layer).

@@ -76,6 +76,8 @@ async fn bench() -> Result<(), Box<dyn std::error::Error>> {
                         options: Some(PlanOptions { denoising_steps: Some(steps), return_future_frames: false, seed: None }),
                         episode_id: format!("bench-{k}"),
                         step: step as u32,
+                        // 3 m per step, as a straight flight would report it.
+                        odometry: Some(worldfly_proto::v1::Odometry { distance_m: 3.0 * step as f32, turned_deg: 0.0 }),
                     };
                     let t = Instant::now();
                     let resp = c.plan(request).await?.into_inner();

@@ -50,6 +50,7 @@ pub fn tiny_run(data: &Path, root: &Path, steps: u64) -> RunConfig {
         action_prediction: None,
         pooled_text: false,
         history_conditioning: false,
+        odometry_conditioning: false,
         halt_after_step: None,
         progress: false,
     }
