@@ -191,14 +191,14 @@ fn parse_poses(rec: &Value, actions: usize) -> std::result::Result<Option<PoseTr
         (Some(_), None) => return Err("`pos` without `yaw`".into()),
         (None, Some(_)) => return Err("`yaw` without `pos`".into()),
     };
-    let list = |v: &Value, name: &str| -> std::result::Result<Vec<Value>, String> {
+    fn list<'v>(v: &'v Value, name: &str, actions: usize) -> std::result::Result<&'v [Value], String> {
         let a = v.as_array().ok_or_else(|| format!("`{name}` is not an array"))?;
         if a.len() != actions {
             return Err(format!("`{name}` has {} entries for {actions} actions", a.len()));
         }
-        Ok(a.clone())
-    };
-    let positions = list(pos, "pos")?
+        Ok(a.as_slice())
+    }
+    let positions = list(pos, "pos", actions)?
         .iter()
         .enumerate()
         .map(|(i, p)| {
@@ -206,7 +206,7 @@ fn parse_poses(rec: &Value, actions: usize) -> std::result::Result<Option<PoseTr
             <[f64; 3]>::try_from(xyz).map_err(|_| format!("`pos[{i}]` is not [x, y, z]"))
         })
         .collect::<std::result::Result<Vec<_>, _>>()?;
-    let yaws = list(yaw, "yaw")?
+    let yaws = list(yaw, "yaw", actions)?
         .iter()
         .enumerate()
         .map(|(i, y)| y.as_f64().filter(|v| v.is_finite()).ok_or_else(|| format!("`yaw[{i}]` is not a number")))
@@ -391,10 +391,7 @@ impl Dataset {
     /// the episode's poses `0 ..= t` (`worldfly_proto::Odometry::from_poses`,
     /// the function the sim-client applies to its UAV's poses).
     pub fn odometry(&self, s: SampleRef) -> Result<Odometry> {
-        let ep = self
-            .episodes
-            .get(s.episode as usize)
-            .ok_or_else(|| TrainerError::dataset(&self.root, format!("no episode {}", s.episode)))?;
+        let ep = self.episode_of(s)?;
         let track = ep.poses.as_ref().ok_or_else(|| {
             TrainerError::dataset(&self.index_file, format!("episode {}: no `pos` / `yaw` arrays, which --odometry-conditioning needs", ep.id))
         })?;
@@ -404,11 +401,14 @@ impl Dataset {
 
     /// The parts of a sample.
     pub fn parts(&self, s: SampleRef, history_length: usize, chunk_length: usize) -> Result<SampleParts> {
-        let ep = self
-            .episodes
+        Ok(sample_parts(self.episode_of(s)?, s.t as usize, history_length, chunk_length))
+    }
+
+    /// The episode a sample belongs to.
+    fn episode_of(&self, s: SampleRef) -> Result<&Episode> {
+        self.episodes
             .get(s.episode as usize)
-            .ok_or_else(|| TrainerError::dataset(&self.root, format!("no episode {}", s.episode)))?;
-        Ok(sample_parts(ep, s.t as usize, history_length, chunk_length))
+            .ok_or_else(|| TrainerError::dataset(&self.root, format!("no episode {}", s.episode)))
     }
 }
 
