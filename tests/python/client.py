@@ -84,6 +84,9 @@ def main():
             frames=frames,
             options=pb.PlanOptions(denoising_steps=2, return_future_frames=info.supports_future_frames, seed=7),
             episode_id="python-client", step=0)
+        if info.odometry_conditioning:
+            # Such a model refuses a Plan without it; at step 0 nothing has been flown yet.
+            request.odometry.CopyFrom(pb.Odometry(distance_m=0.0, turned_deg=0.0))
         response = planner.Plan(request, metadata=metadata, timeout=60)
         assert len(response.actions) == info.chunk_length, f"got {len(response.actions)} actions"
         for a in response.actions:

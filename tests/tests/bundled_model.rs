@@ -6,7 +6,7 @@
 
 use std::path::Path;
 
-use worldfly_proto::v1::{FrameEncoding, InfoRequest, PlanOptions, PlanRequest};
+use worldfly_proto::v1::{FrameEncoding, InfoRequest, Odometry, PlanOptions, PlanRequest};
 use worldfly_tests::{client, rgb8_frames, start_server};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -23,18 +23,28 @@ async fn the_bundled_model_loads_and_plans() {
     assert_eq!(info.default_denoising_steps, 10);
     assert!(info.supports_future_frames);
 
-    let resp = c
-        .plan(PlanRequest {
-            instruction: "Fly along the street and turn left at the second intersection, then stop at the tower.".into(),
-            frames: rgb8_frames(224, 224, 3),
-            options: Some(PlanOptions { denoising_steps: Some(4), return_future_frames: true, seed: Some(3) }),
-            episode_id: "bundled".into(),
-            step: 0,
-            odometry: None,
-        })
-        .await
-        .unwrap()
-        .into_inner();
+    let request = PlanRequest {
+        instruction: "Fly along the street and turn left at the second intersection, then stop at the tower.".into(),
+        frames: rgb8_frames(224, 224, 3),
+        options: Some(PlanOptions { denoising_steps: Some(4), return_future_frames: true, seed: Some(3) }),
+        episode_id: "bundled".into(),
+        step: 0,
+        odometry: None,
+    };
+    // A model trained with --odometry-conditioning needs the distance flown and
+    // yaw turned; config.json and Info must agree on whether it does.
+    let config: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("config.json")).unwrap()).unwrap();
+    let wants_odometry = config["odometry_conditioning"].as_bool().unwrap_or(false);
+    assert_eq!(info.odometry_conditioning, wants_odometry, "Info disagrees with config.json");
+    let request = if wants_odometry {
+        let refused = c.plan(request.clone()).await.expect_err("a Plan without odometry is refused");
+        assert_eq!(refused.code(), tonic::Code::InvalidArgument);
+        assert!(refused.message().starts_with("odometry"), "{}", refused.message());
+        PlanRequest { odometry: Some(Odometry { distance_m: 0.0, turned_deg: 0.0 }), ..request }
+    } else {
+        request
+    };
+    let resp = c.plan(request).await.unwrap().into_inner();
     assert_eq!(resp.actions.len(), 4);
     assert!(resp.actions.iter().all(|a| a.vector.len() == 8 && a.vector.iter().all(|x| x.is_finite())));
     assert_eq!(resp.future_frames.len(), 4);
