@@ -16,7 +16,7 @@ a stride-2 conv, mid ResBlock, GroupNorm, SiLU, conv_out) on the 3 history
 frames, then the 10-step loop. Ours also runs the T5 text encoder (~2 ms) in
 its full plan.
 
-    python3 model/bench/torch_eager_denoiser.py models/worldfly-small/config.json --threads 1
+    python3 model/bench/torch_eager_denoiser.py models/worldfly-small-450/config.json --threads 1
 """
 import argparse, json, math, statistics, time
 import torch
