@@ -37,6 +37,8 @@ fn write_tiny_dataset(dir: &std::path::Path) {
         let folder = dir.join("images").join(&id);
         std::fs::create_dir_all(&folder).unwrap();
         let actions = [9, 2, 0];
+        // Poses before each action: 9 m forward, then a 30 degree left turn.
+        let (pos, yaw) = (poses_of_tiny_episode(e), [0.0, 0.0, std::f64::consts::FRAC_PI_6]);
         for k in 0..actions.len() {
             let img = image::RgbImage::from_fn(32, 32, |x, y| image::Rgb([(x * 8) as u8, (y * 8) as u8, (40 * (e + k)) as u8]));
             img.save(folder.join(format!("{k:03}.png"))).unwrap();
@@ -44,18 +46,58 @@ fn write_tiny_dataset(dir: &std::path::Path) {
         index.push(serde_json::json!({
             "id": id, "image_path": format!("images/{id}"), "gpt_instruction": instruction,
             "action": actions, "index_list": (0..actions.len()).map(|k| k.to_string()).collect::<Vec<_>>(),
+            "pos": pos, "yaw": yaw,
         }));
     }
     std::fs::write(dir.join("easy.json"), serde_json::to_string(&index).unwrap()).unwrap();
 }
 
+fn poses_of_tiny_episode(e: usize) -> [[f64; 3]; 3] {
+    let (x, z) = (10.0 * e as f64, 9.5);
+    [[x, 0.0, z], [x + 9.0, 0.0, z], [x + 9.0, 0.0, z]]
+}
+
 /// `trainer/scripts/input_ablation.py` (the issue-5 diagnostic) runs against a
 /// real server: four conditions, accuracies in [0, 1], the true condition
-/// unchanged against itself, and a bad `--samples` refused by name.
+/// unchanged against itself, and a bad `--samples` refused by name; against
+/// a model trained with odometry too (which refuses a Plan without it).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn input_ablation_script_reports_every_condition() {
-    let model = tiny_model_dir();
-    let server = start_server(model.path(), |_| {}).await;
+    let plain = tiny_model_dir();
+    input_ablation_against(plain.path()).await;
+    let odometry = tempfile::tempdir().unwrap();
+    let cfg = worldfly_model::WorldFlyConfig { odometry_conditioning: true, ..worldfly_model::WorldFlyConfig::tiny() };
+    worldfly_model::plan::WorldFly::write_untrained(odometry.path(), cfg, 7).unwrap();
+    input_ablation_against(odometry.path()).await;
+}
+
+/// The script's odometry is the sim-client's: `odometry_of` on a dataset
+/// episode's poses equals `worldfly_proto::Odometry::from_poses`.
+#[test]
+fn input_ablation_odometry_matches_the_sim_client() {
+    let pos = poses_of_tiny_episode(1);
+    let yaw = [0.0, 3.0, -3.0]; // the second turn wraps across pi
+    let scripts = concat!(env!("CARGO_MANIFEST_DIR"), "/../trainer/scripts");
+    let program = format!(
+        "import sys; sys.path.insert(0, {scripts:?}); import input_ablation as a\n\
+         class Pb:\n    Odometry = staticmethod(lambda **kw: kw)\n\
+         ep = {{'pos': {pos:?}, 'yaw': {yaw:?}}}\n\
+         for t in range(3):\n    o = a.odometry_of(Pb, ep, t); print(o['distance_m'], o['turned_deg'])"
+    );
+    let output = Command::new("python3").args(["-c", &program]).output().expect("python3 runs");
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    let lines: Vec<String> = String::from_utf8_lossy(&output.stdout).lines().map(str::to_string).collect();
+    assert_eq!(lines.len(), 3, "{lines:?}");
+    for (t, line) in lines.iter().enumerate() {
+        let got: Vec<f64> = line.split(' ').map(|v| v.parse().unwrap()).collect();
+        let want = worldfly_proto::Odometry::from_poses(&pos[..=t], &yaw[..=t]);
+        assert!((got[0] - want.distance_m as f64).abs() < 1e-3, "step {t}: {got:?} vs {want:?}");
+        assert!((got[1] - want.turned_deg as f64).abs() < 1e-3, "step {t}: {got:?} vs {want:?}");
+    }
+}
+
+async fn input_ablation_against(model: &std::path::Path) {
+    let server = start_server(model, |_| {}).await;
     let work = tempfile::tempdir().unwrap();
     let data = work.path().join("easy");
     write_tiny_dataset(&data);

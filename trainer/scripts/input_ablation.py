@@ -15,6 +15,10 @@ differs:
 * `other both`: that other instruction and those other frames, i.e. inputs
   unrelated to the sample: what sampling the learnt action marginal scores.
 
+A model trained with `--odometry-conditioning` gets the sample's own
+odometry (distance flown and yaw turned since the episode's start, as the
+sim-client computes it) in every condition.
+
 It reports, per condition, how often the first decoded action (and the whole
 chunk) equals the expert's, and how often the first action differs from the
 `true` condition's. A policy that ignores an input gives the same answers
@@ -29,6 +33,7 @@ so batching cannot change an answer.
 """
 import argparse
 import json
+import math
 import os
 import random
 import sys
@@ -75,12 +80,28 @@ def expert_chunk(ep, t):
     return acts + [STOP] * (CHUNK - len(acts))
 
 
-def plan(planner, pb, instruction, frames, seed, steps):
+def odometry_of(pb, ep, t):
+    """What the sim-client sends at step t: the distance flown and the yaw
+    turned over the poses 0 ..= t (`worldfly_proto::Odometry::from_poses`)."""
+    pos, yaw = ep["pos"][:t + 1], ep["yaw"][:t + 1]
+    distance = sum(math.dist(a, b) for a, b in zip(pos, pos[1:]))
+    turned = 0.0
+    for a, b in zip(yaw, yaw[1:]):
+        d = (b - a) % math.tau
+        turned += min(d, math.tau - d)
+    return pb.Odometry(distance_m=distance, turned_deg=math.degrees(turned))
+
+
+def plan(planner, pb, instruction, frames, seed, steps, odometry=None):
+    """The decoded chunk (None for an off-table vector). `odometry` goes out
+    only when given: send it to a model whose Info says odometry_conditioning."""
     options = pb.PlanOptions(seed=seed, return_future_frames=False)
     if steps:
         options.denoising_steps = steps
-    r = planner.Plan(pb.PlanRequest(instruction=instruction, frames=frames, options=options,
-                                    episode_id="input-ablation"), timeout=120)
+    request = pb.PlanRequest(instruction=instruction, frames=frames, options=options, episode_id="input-ablation")
+    if odometry is not None:
+        request.odometry.CopyFrom(odometry)
+    r = planner.Plan(request, timeout=120)
     return [a.primitive if a.valid else None for a in r.actions]
 
 
@@ -127,9 +148,11 @@ def main():
             }
             seed = args.seed * 1_000_003 + i
             expert = expert_chunk(ep, t)
-            answers = {c: plan(planner, pb, *inputs[c], seed, args.denoising_steps) for c in conditions}
+            # The sample's own odometry in every condition: it is the UAV's, not the frames'.
+            odometry = odometry_of(pb, ep, t) if info.odometry_conditioning else None
+            answers = {c: plan(planner, pb, *inputs[c], seed, args.denoising_steps, odometry) for c in conditions}
             if i == 0:
-                again = plan(planner, pb, *inputs["true"], seed, args.denoising_steps)
+                again = plan(planner, pb, *inputs["true"], seed, args.denoising_steps, odometry)
                 if again != answers["true"]:
                     raise SystemExit("the server is not deterministic for a fixed seed; the ablation needs it")
             for c in conditions:
