@@ -142,3 +142,57 @@ async fn input_ablation_against(model: &std::path::Path) {
     server.shutdown();
     server.wait().await.unwrap();
 }
+
+/// `trainer/scripts/consensus_probe.py` runs against a real server: its
+/// figures are shares in [0, 1], the mode is the sim-client's (ties to the
+/// first drawn, off-table draws cast no vote), and a bad `--draws` is refused
+/// by name.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn consensus_probe_script_reports_single_and_consensus_accuracy() {
+    let scripts = concat!(env!("CARGO_MANIFEST_DIR"), "/../trainer/scripts");
+    let program = format!(
+        "import sys; sys.path.insert(0, {scripts:?}); from consensus_probe import mode_of\n\
+         print(mode_of([None, 2, 3, 3, 2]), mode_of([None, 9, 3, 3]), mode_of([None, None]))"
+    );
+    let output = Command::new("python3").args(["-c", &program]).output().expect("python3 runs");
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    assert_eq!(String::from_utf8_lossy(&output.stdout).trim(), "2 3 None");
+
+    let model = tiny_model_dir();
+    let server = start_server(model.path(), |_| {}).await;
+    let work = tempfile::tempdir().unwrap();
+    let data = work.path().join("easy");
+    write_tiny_dataset(&data);
+    let json = work.path().join("consensus.json");
+    let run = |draws: &str| {
+        let (addr, data, json) = (server.grpc_addr.to_string(), data.clone(), json.clone());
+        let draws = draws.to_string();
+        tokio::task::spawn_blocking(move || {
+            Command::new("python3")
+                .arg(format!("{scripts}/consensus_probe.py"))
+                .args(["--addr", &addr, "--data"])
+                .arg(&data)
+                .args(["--samples", "4", "--draws", &draws, "--denoising-steps", "2", "--json"])
+                .arg(&json)
+                .output()
+        })
+    };
+    let output = run("3").await.unwrap().unwrap();
+    assert!(
+        output.status.success(),
+        "consensus_probe.py failed:\nstdout: {}\nstderr: {}",
+        String::from_utf8_lossy(&output.stdout),
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    assert_eq!((report["samples"].as_u64(), report["draws"].as_u64()), (Some(4), Some(3)));
+    for field in ["single_first_action_accuracy", "consensus_first_action_accuracy", "mode_agreement", "off_table_draws", "samples_all_off_table"] {
+        let v = report[field].as_f64().unwrap_or_else(|| panic!("{field} is not a number: {report}"));
+        assert!((0.0..=1.0).contains(&v), "{field} = {v}");
+    }
+    let bad = run("1").await.unwrap().unwrap();
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("--draws"), "{}", String::from_utf8_lossy(&bad.stderr));
+    server.shutdown();
+    server.wait().await.unwrap();
+}
