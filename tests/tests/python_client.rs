@@ -193,6 +193,33 @@ async fn consensus_probe_script_reports_single_and_consensus_accuracy() {
     let bad = run("1").await.unwrap().unwrap();
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("--draws"), "{}", String::from_utf8_lossy(&bad.stderr));
+
+    // --at-fork: a takeover dataset (train.json with expert_from) is probed
+    // once per takeover episode, at its fork.
+    let takeover = work.path().join("takeover");
+    write_tiny_dataset(&takeover);
+    let mut index: Vec<serde_json::Value> = serde_json::from_slice(&std::fs::read(takeover.join("easy.json")).unwrap()).unwrap();
+    for e in &mut index {
+        e["expert_from"] = 1.into();
+    }
+    std::fs::write(takeover.join("train.json"), serde_json::to_string(&index).unwrap()).unwrap();
+    let (addr, json_at_fork) = (server.grpc_addr.to_string(), work.path().join("at-fork.json"));
+    let at_fork = json_at_fork.clone();
+    let output = tokio::task::spawn_blocking(move || {
+        Command::new("python3")
+            .arg(format!("{scripts}/consensus_probe.py"))
+            .args(["--addr", &addr, "--at-fork", "--data"])
+            .arg(&takeover)
+            .args(["--samples", "10", "--draws", "2", "--denoising-steps", "2", "--json"])
+            .arg(&at_fork)
+            .output()
+    })
+    .await
+    .unwrap()
+    .unwrap();
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(&json_at_fork).unwrap()).unwrap();
+    assert_eq!((report["samples"].as_u64(), report["at_fork"].as_bool()), (Some(3), Some(true)), "{report}");
     server.shutdown();
     server.wait().await.unwrap();
 }

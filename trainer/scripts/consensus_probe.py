@@ -18,6 +18,10 @@ with its own sampler seed, and reports on the expert's own states:
 * `off-table`: the share of draws that decode to no primitive, and the share
   of samples where every draw does.
 
+With `--at-fork` the states are a policy's instead of the expert's: each
+episode of a `sim-client takeover` dataset at its fork, the pose a served
+policy flew to, labelled with the A* expert's action from there.
+
     target/release/worldfly-server --model MODEL_DIR --addr 127.0.0.1:50061 &
     python3 trainer/scripts/consensus_probe.py --addr 127.0.0.1:50061 --data data/easy --samples 200 --draws 8
 
@@ -55,6 +59,9 @@ def main():
     ap.add_argument("--data", required=True, help="a datagen split directory, e.g. data/easy")
     ap.add_argument("--samples", type=int, default=200)
     ap.add_argument("--draws", type=int, default=8, help="sampled chunks per sample (sim-client --consensus N)")
+    ap.add_argument("--at-fork", action="store_true",
+                    help="--data is a `sim-client takeover` dataset: probe each takeover episode at its fork "
+                         "(a pose a policy flew to, with the expert's action from it)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--denoising-steps", type=int, default=0, help="0 = the model's default")
     ap.add_argument("--json", help="also write the figures to this file")
@@ -65,7 +72,7 @@ def main():
         raise SystemExit(f"--draws must be between 2 and 64 (sim-client --consensus), got {args.draws}")
 
     rng = random.Random(args.seed)
-    _, samples = load_samples(args.data, args.samples, rng)
+    _, samples = load_samples(args.data, args.samples, rng, at_fork=args.at_fork)
     single_ok = consensus_ok = agreement = off_table = all_off_table = 0.0
     with tempfile.TemporaryDirectory() as tmp:
         pb, pb_grpc = generate_stubs(tmp)
@@ -96,7 +103,7 @@ def main():
     n = len(samples)
     result = {
         "model_id": info.model_id, "variant": info.variant, "data": args.data, "samples": n,
-        "draws": args.draws, "seed": args.seed,
+        "draws": args.draws, "seed": args.seed, "at_fork": args.at_fork,
         "single_first_action_accuracy": single_ok / n,
         "consensus_first_action_accuracy": consensus_ok / n,
         "mode_agreement": agreement / n,

@@ -49,12 +49,22 @@ CHUNK = 4
 STOP = 0
 
 
-def load_samples(data_dir, count, rng):
-    """(episode, t) pairs drawn uniformly over episodes, then over steps."""
-    split = os.path.basename(os.path.normpath(data_dir))
+def load_samples(data_dir, count, rng, at_fork=False):
+    """(episode, t) pairs drawn uniformly over episodes, then over steps.
+
+    With `at_fork` (a `sim-client takeover` dataset): `count` takeover
+    episodes drawn without replacement, each at its fork step `expert_from`,
+    the pose the policy flew to, labelled with the expert's action from it."""
+    split = "train" if at_fork else os.path.basename(os.path.normpath(data_dir))
     episodes = json.load(open(os.path.join(data_dir, f"{split}.json")))
     if not episodes:
         raise SystemExit(f"--data {data_dir}: no episodes in {split}.json")
+    if at_fork:
+        forked = [e for e in episodes if "expert_from" in e]
+        if not forked:
+            raise SystemExit(f"--data {data_dir}: no takeover episodes (expert_from) in train.json")
+        picked = rng.sample(forked, min(count, len(forked)))
+        return episodes, [(ep, ep["expert_from"]) for ep in picked]
     samples = []
     for _ in range(count):
         ep = rng.choice(episodes)
