@@ -172,6 +172,13 @@ struct Args {
     /// [default: off, the paper's model].
     #[arg(long)]
     odometry_conditioning: bool,
+    /// Start training from this trained model directory's weights instead
+    /// of fresh ones (fine-tuning, e.g. a DAgger round: `--extra-data` from
+    /// `sim-client takeover`, a lower --lr); optimizer and schedule start
+    /// afresh. It must be the same model (preset, variant, conditionings)
+    /// with the work directory's tokenizer and VAE.
+    #[arg(long, value_name = "MODEL_DIR")]
+    init_from: Option<PathBuf>,
     /// Testing aid: stop abruptly after this many updates (no checkpoint, no
     /// model directory), as a kill -9 would.
     #[arg(long, hide = true)]
@@ -224,6 +231,7 @@ fn main() -> anyhow::Result<()> {
         pooled_text: a.pooled_text,
         history_conditioning: a.history_conditioning,
         odometry_conditioning: a.odometry_conditioning,
+        init_from: a.init_from,
         halt_after_step: a.halt_after_step,
         progress: !a.no_progress,
     };

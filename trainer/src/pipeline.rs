@@ -150,6 +150,15 @@ pub struct RunConfig {
     /// checkpoint.
     #[serde(default)]
     pub odometry_conditioning: bool,
+    /// `--init-from MODEL_DIR`: start stage (d) from a trained model
+    /// directory's policy weights instead of fresh seeded ones (fine-tuning,
+    /// e.g. a DAgger round on `sim-client takeover` data); the optimizer and
+    /// the schedule start afresh. The directory must hold the same model
+    /// (config.json up to the training-only fields), the work directory's
+    /// tokenizer and the same VAE. Recorded in every checkpoint (sha256 of
+    /// its weights).
+    #[serde(default)]
+    pub init_from: Option<PathBuf>,
     /// Test hook simulating `kill -9`: stop right after this many updates,
     /// with no checkpoint and no model directory.
     pub halt_after_step: Option<u64>,
@@ -199,6 +208,10 @@ pub struct TrainState {
     /// Whether the adaLNs read the odometry (checkpoints before 20 Dec: no).
     #[serde(default)]
     pub odometry_conditioning: bool,
+    /// SHA-256 of the `--init-from` weights the run started from (None:
+    /// fresh seeded weights, as every checkpoint before 20 Dec).
+    #[serde(default)]
+    pub init_from_sha256: Option<String>,
 }
 
 fn default_lambda_action() -> f64 {
@@ -263,6 +276,48 @@ fn load_into_varmap(varmap: &VarMap, path: &Path, device: &Device) -> Result<()>
         var.set(&t.to_dtype(var.dtype())?)?;
     }
     Ok(())
+}
+
+/// Checks that `dir` (`--init-from`) holds a model this run can start from
+/// and returns its weights file and their SHA-256: the same architecture
+/// and conditionings as `cfg` (config.json may differ only in the fields
+/// that shape training or sampling, not the weights), the work directory's
+/// tokenizer (else the token ids would mean other words) and the VAE whose
+/// latents the run trains on.
+fn check_init_from(dir: &Path, cfg: &WorldFlyConfig, work_dir: &Path, vae_sha: &str) -> Result<(PathBuf, String)> {
+    let field = "init_from";
+    let bad = |problem: String| TrainerError::config(field, format!("{}: {problem}", dir.display()));
+    let theirs = WorldFlyConfig::from_file(&dir.join(mckpt::CONFIG_FILE)).map_err(|e| bad(format!("not a model directory: {e}")))?;
+    let mut comparable = theirs.clone();
+    comparable.lambda_action = cfg.lambda_action;
+    comparable.tau_sampling = cfg.tau_sampling;
+    comparable.denoising_steps = cfg.denoising_steps;
+    comparable.action_noise_scale = cfg.action_noise_scale;
+    comparable.action_cache_size = cfg.action_cache_size;
+    comparable.action_vote_decay = cfg.action_vote_decay;
+    if comparable != *cfg {
+        let (a, b) = (serde_json::to_value(&comparable).unwrap_or_default(), serde_json::to_value(cfg).unwrap_or_default());
+        let differ: Vec<String> = match (a.as_object(), b.as_object()) {
+            (Some(a), Some(b)) => a.keys().filter(|k| a.get(*k) != b.get(*k)).cloned().collect(),
+            _ => Vec::new(),
+        };
+        return Err(bad(format!("another model than this run's (config.json differs in {}); start from a model of the same preset, variant and conditionings", differ.join(", "))));
+    }
+    let same_file = |name: &str, ours: &Path| -> Result<()> {
+        let theirs = dir.join(name);
+        if atomic::sha256_file(&theirs).map_err(|e| bad(format!("{name}: {e}")))? != atomic::sha256_file(ours)? {
+            return Err(bad(format!("its {name} is not this run's ({}); fine-tune with the tokenizer and VAE it was trained with", ours.display())));
+        }
+        Ok(())
+    };
+    same_file(mckpt::TOKENIZER_FILE, &work_dir.join(mckpt::TOKENIZER_FILE))?;
+    let theirs_vae = atomic::sha256_file(&dir.join(mckpt::VAE_WEIGHTS)).map_err(|e| bad(format!("{}: {e}", mckpt::VAE_WEIGHTS)))?;
+    if theirs_vae != vae_sha {
+        return Err(bad(format!("its VAE (sha256 {theirs_vae}) is not this run's ({vae_sha})")));
+    }
+    let weights = dir.join(mckpt::MODEL_WEIGHTS);
+    let sha = atomic::sha256_file(&weights).map_err(|e| bad(format!("{}: {e}", mckpt::MODEL_WEIGHTS)))?;
+    Ok((weights, sha))
 }
 
 /// The trainable policy: the text encoder and the denoiser over one VarMap
@@ -644,6 +699,8 @@ fn train_policy(
     schedule.validate()?;
     let adamw = AdamWConfig { weight_decay: rc.weight_decay, ..AdamWConfig::default() };
     let policy = Policy::new(cfg, device, rc.seed)?;
+    let init = rc.init_from.as_deref().map(|dir| check_init_from(dir, cfg, &rc.work_dir, vae_sha)).transpose()?;
+    let init_sha = init.as_ref().map(|(_, sha)| sha.clone());
     let vars = named_vars(&policy.varmap)?;
     let var_list: Vec<Var> = vars.iter().map(|(_, v)| v.clone()).collect();
     let mut opt = AdamW::new(vars, adamw)?;
@@ -673,6 +730,8 @@ fn train_policy(
             expect("history_conditioning", state.history_conditioning == cfg.history_conditioning, history_flag.into())?;
             let odometry_flag = if state.odometry_conditioning { "--odometry-conditioning" } else { "no --odometry-conditioning" };
             expect("odometry_conditioning", state.odometry_conditioning == cfg.odometry_conditioning, odometry_flag.into())?;
+            let init_detail = state.init_from_sha256.as_deref().map_or("fresh weights (no --init-from)".into(), |s| format!("--init-from weights of sha256 {s}"));
+            expect("init_from", state.init_from_sha256 == init_sha, init_detail)?;
             load_into_varmap(&policy.varmap, &dir.join("model.safetensors"), device)?;
             let moments = candle_core::safetensors::load(dir.join("optimizer.safetensors"), device)
                 .map_err(|e| TrainerError::corrupt(dir, format!("unreadable optimizer.safetensors: {e}")))?;
@@ -705,6 +764,10 @@ fn train_policy(
             ckpt_root.display()
         )));
     }
+    if let (0, Some((weights, sha))) = (start, &init) {
+        load_into_varmap(&policy.varmap, weights, device)?;
+        eprintln!("[d] starting from the weights of {} (sha256 {})", weights.display(), &sha[..12]);
+    }
     let mut log = if start > 0 { report::truncate_log(&log_path, start)? } else {
         if log_path.exists() {
             std::fs::remove_file(&log_path).map_err(|e| TrainerError::io(&log_path, e))?;
@@ -733,6 +796,7 @@ fn train_policy(
             pooled_text: cfg.pooled_text,
             history_conditioning: cfg.history_conditioning,
             odometry_conditioning: cfg.odometry_conditioning,
+            init_from_sha256: init_sha.clone(),
         };
         checkpoint::write(&ckpt_root, step, rc.keep_checkpoints, |d| {
             mckpt::save_varmaps(&d.join("model.safetensors"), &[&policy.varmap])?;

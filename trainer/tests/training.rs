@@ -396,3 +396,67 @@ fn export_checkpoint_writes_a_model_dir_and_leaves_the_run_untouched() {
     resume.out = tmp.path().join("final");
     assert_eq!(pipeline::run(&resume, &Device::Cpu).expect("resumed run").step, 12);
 }
+
+/// `--init-from MODEL_DIR` starts from a trained model's weights (at a
+/// vanishing lr the fine-tuned weights equal them), is recorded in the
+/// checkpoints (a resume without it is refused), and refuses a directory of
+/// another model or tokenizer, naming the field and the difference.
+#[test]
+fn init_from_starts_from_a_trained_model_and_refuses_another_one() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let data = tmp.path().join("data");
+    common::make_dataset(&data, 3, 5);
+    let mut base = common::tiny_run(&data, &tmp.path().join("base"), 20);
+    base.vae_steps = 2;
+    pipeline::run(&base, &Device::Cpu).expect("base run");
+    let base_log = read_log(&base.work_dir.join("training_log.jsonl")).expect("log");
+
+    let mut fine = common::tiny_run(&data, &tmp.path().join("fine"), 5);
+    common::copy_stages(&base.work_dir, &fine.work_dir);
+    fine.init_from = Some(base.out.clone());
+    fine.lr = 1e-12;
+    fine.warmup_steps = 0;
+    pipeline::run(&fine, &Device::Cpu).expect("fine-tuning run");
+    let weights = |dir: &Path| candle_core::safetensors::load(dir.join("model.safetensors"), &Device::Cpu).expect("weights");
+    let (a, b) = (weights(&base.out), weights(&fine.out));
+    assert_eq!(a.len(), b.len());
+    for (name, t) in &a {
+        let diff = (t - &b[name]).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+        assert!(diff < 1e-6, "{name} moved by {diff} at lr 1e-12: the run did not start from the --init-from weights");
+    }
+    let fine_log = read_log(&fine.work_dir.join("training_log.jsonl")).expect("log");
+    assert!(fine_log[0].loss < base_log[0].loss, "a trained start must begin below a fresh one: {} vs {}", fine_log[0].loss, base_log[0].loss);
+
+    // A halted fine-tuning run cannot be resumed as a fresh one.
+    let mut halted = common::tiny_run(&data, &tmp.path().join("halted"), 8);
+    common::copy_stages(&base.work_dir, &halted.work_dir);
+    halted.init_from = Some(base.out.clone());
+    halted.halt_after_step = Some(6);
+    pipeline::run(&halted, &Device::Cpu).expect("halted run");
+    halted.halt_after_step = None;
+    halted.resume = true;
+    let mut fresh = halted.clone();
+    fresh.init_from = None;
+    let err = pipeline::run(&fresh, &Device::Cpu).expect_err("resume without --init-from must be refused");
+    assert!(matches!(err, TrainerError::Config { .. }) && err.to_string().contains("init_from"), "{err}");
+    assert_eq!(pipeline::run(&halted, &Device::Cpu).expect("resumed fine-tuning").step, 8);
+
+    // Another model's directory: another conditioning, another tokenizer.
+    let other = tmp.path().join("other-model");
+    std::fs::create_dir_all(&other).unwrap();
+    for f in ["config.json", "model.safetensors", "vae.safetensors", "tokenizer.json"] {
+        std::fs::copy(base.out.join(f), other.join(f)).unwrap();
+    }
+    let mut cfg: serde_json::Value = serde_json::from_slice(&std::fs::read(other.join("config.json")).unwrap()).unwrap();
+    cfg["history_conditioning"] = true.into();
+    std::fs::write(other.join("config.json"), serde_json::to_vec(&cfg).unwrap()).unwrap();
+    let mut wrong = common::tiny_run(&data, &tmp.path().join("wrong"), 5);
+    common::copy_stages(&base.work_dir, &wrong.work_dir);
+    wrong.init_from = Some(other.clone());
+    let err = pipeline::run(&wrong, &Device::Cpu).expect_err("another architecture must be refused");
+    assert!(err.to_string().contains("init_from") && err.to_string().contains("history_conditioning"), "{err}");
+    std::fs::copy(base.out.join("config.json"), other.join("config.json")).unwrap();
+    std::fs::write(other.join("tokenizer.json"), b"{}").unwrap();
+    let err = pipeline::run(&wrong, &Device::Cpu).expect_err("another tokenizer must be refused");
+    assert!(err.to_string().contains("init_from") && err.to_string().contains("tokenizer.json"), "{err}");
+}
