@@ -38,10 +38,8 @@ import sys
 import tempfile
 from collections import Counter
 
-import grpc
-
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from input_ablation import HISTORY, CHUNK, expert_chunk, frames_of, generate_stubs, load_samples, odometry_of, plan  # noqa: E402
+from input_ablation import connect, expert_chunk, frames_of, generate_stubs, load_samples, odometry_of, plan  # noqa: E402
 
 
 def mode_of(first_actions):
@@ -76,13 +74,7 @@ def main():
     single_ok = consensus_ok = agreement = off_table = all_off_table = 0.0
     with tempfile.TemporaryDirectory() as tmp:
         pb, pb_grpc = generate_stubs(tmp)
-        channel = grpc.insecure_channel(args.addr)
-        grpc.channel_ready_future(channel).result(timeout=60)
-        planner = pb_grpc.PlannerStub(channel)
-        info = planner.Info(pb.InfoRequest(), timeout=10)
-        if (info.history_length, info.chunk_length) != (HISTORY, CHUNK):
-            raise SystemExit(f"server has history {info.history_length}, chunk {info.chunk_length}; "
-                             f"this probe assumes {HISTORY} and {CHUNK}")
+        planner, info = connect(args.addr, pb, pb_grpc)
         for i, (ep, t) in enumerate(samples):
             frames = frames_of(pb, args.data, ep, t)
             odometry = odometry_of(pb, ep, t) if info.odometry_conditioning else None

@@ -115,6 +115,19 @@ def plan(planner, pb, instruction, frames, seed, steps, odometry=None):
     return [a.primitive if a.valid else None for a in r.actions]
 
 
+def connect(addr, pb, pb_grpc):
+    """A Planner stub on a ready server and its Info, checked against the
+    history and chunk lengths these probes assume."""
+    channel = grpc.insecure_channel(addr)
+    grpc.channel_ready_future(channel).result(timeout=60)
+    planner = pb_grpc.PlannerStub(channel)
+    info = planner.Info(pb.InfoRequest(), timeout=10)
+    if (info.history_length, info.chunk_length) != (HISTORY, CHUNK):
+        raise SystemExit(f"server has history {info.history_length}, chunk {info.chunk_length}; "
+                         f"this probe assumes {HISTORY} and {CHUNK}")
+    return planner, info
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--addr", required=True, help="host:port of a running worldfly-server")
@@ -131,13 +144,7 @@ def main():
     episodes, samples = load_samples(args.data, args.samples, rng)
     with tempfile.TemporaryDirectory() as tmp:
         pb, pb_grpc = generate_stubs(tmp)
-        channel = grpc.insecure_channel(args.addr)
-        grpc.channel_ready_future(channel).result(timeout=60)
-        planner = pb_grpc.PlannerStub(channel)
-        info = planner.Info(pb.InfoRequest(), timeout=10)
-        if (info.history_length, info.chunk_length) != (HISTORY, CHUNK):
-            raise SystemExit(f"server has history {info.history_length}, chunk {info.chunk_length}; "
-                             f"this probe assumes {HISTORY} and {CHUNK}")
+        planner, info = connect(args.addr, pb, pb_grpc)
 
         conditions = ["true", "other instruction", "other frames", "other both"]
         first_ok = {c: 0 for c in conditions}
