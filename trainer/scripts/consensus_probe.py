@@ -31,7 +31,6 @@ j). A model trained with `--odometry-conditioning` gets each sample's
 odometry. Requests go one at a time, so batching cannot change an answer.
 """
 import argparse
-import json
 import os
 import random
 import sys
@@ -39,7 +38,8 @@ import tempfile
 from collections import Counter
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from input_ablation import connect, expert_chunk, frames_of, generate_stubs, load_samples, odometry_of, plan  # noqa: E402
+from input_ablation import (  # noqa: E402
+    connect, expert_chunk, frames_of, generate_stubs, load_samples, odometry_of, plan, write_json)
 
 
 def mode_of(first_actions):
@@ -109,9 +109,7 @@ def main():
           f"off-table draws {100 * result['off_table_draws']:.1f} %, "
           f"samples with every draw off-table {100 * result['samples_all_off_table']:.1f} %")
     if args.json:
-        with open(args.json + ".tmp", "w") as f:
-            json.dump(result, f, indent=2)
-        os.replace(args.json + ".tmp", args.json)
+        write_json(args.json, result)
 
 
 if __name__ == "__main__":

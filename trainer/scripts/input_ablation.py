@@ -128,6 +128,13 @@ def connect(addr, pb, pb_grpc):
     return planner, info
 
 
+def write_json(path, value):
+    """Writes `value` to `path` whole or not at all (temp file, then rename)."""
+    with open(path + ".tmp", "w") as f:
+        json.dump(value, f, indent=2)
+    os.replace(path + ".tmp", path)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--addr", required=True, help="host:port of a running worldfly-server")
@@ -197,9 +204,7 @@ def main():
         print(f"{c:<18} {100 * r['first_action_accuracy']:>10.1f} {100 * r['chunk_accuracy']:>10.1f} "
               f"{100 * r['first_action_invalid']:>9.1f} {100 * r['first_action_changed_vs_true']:>9.1f}")
     if args.json:
-        with open(args.json + ".tmp", "w") as f:
-            json.dump(result, f, indent=2)
-        os.replace(args.json + ".tmp", args.json)
+        write_json(args.json, result)
 
 
 if __name__ == "__main__":
