@@ -484,6 +484,8 @@ pub fn run(rc: &RunConfig, device: &Device) -> Result<RunSummary> {
     let vae_sha = atomic::sha256_file(&vae_file)?;
     let vae = ConvVae::load(vae_cfg.clone(), &[&vae_file], CONV_VAE_PREFIX, device)?;
     let vae_report: serde_json::Value = atomic::read_json(&vae_dir.join("report.json")).unwrap_or(serde_json::Value::Null);
+    // Before stage (c), which can take minutes on new data.
+    let init = rc.init_from.as_deref().map(|dir| check_init_from(dir, &cfg, &rc.work_dir, &vae_sha)).transpose()?;
 
     // (c) Latent caches.
     let prepare = |ds: Dataset, name: &str| -> Result<Prepared> {
@@ -513,7 +515,7 @@ pub fn run(rc: &RunConfig, device: &Device) -> Result<RunSummary> {
     let (train_samples, holdout_samples) = split_holdout(&train, rc.holdout_fraction, rc.seed);
 
     // (d) WorldFly training.
-    let summary = train_policy(rc, &cfg, &tokenizer, &train, &train_samples, &vae_sha, device)?;
+    let summary = train_policy(rc, &cfg, &tokenizer, &train, &train_samples, &vae_sha, init, device)?;
     let Some((policy, log)) = summary.0 else {
         return Ok(summary.1);
     };
@@ -685,7 +687,7 @@ fn fit_vae(rc: &RunConfig, vae_cfg: &worldfly_model::codec::ConvVaeConfig, ds: &
 }
 
 /// Stage (d). Returns the trained policy and its log, or `None` when halted.
-#[allow(clippy::type_complexity)]
+#[allow(clippy::type_complexity, clippy::too_many_arguments)]
 fn train_policy(
     rc: &RunConfig,
     cfg: &WorldFlyConfig,
@@ -693,13 +695,13 @@ fn train_policy(
     train: &Prepared,
     samples: &[SampleRef],
     vae_sha: &str,
+    init: Option<(PathBuf, String)>,
     device: &Device,
 ) -> Result<(Option<(Policy, Vec<LogEntry>)>, RunSummary)> {
     let schedule = LrSchedule { peak_lr: rc.lr, warmup_steps: rc.warmup_steps, total_steps: rc.steps, min_lr_ratio: rc.min_lr_ratio };
     schedule.validate()?;
     let adamw = AdamWConfig { weight_decay: rc.weight_decay, ..AdamWConfig::default() };
     let policy = Policy::new(cfg, device, rc.seed)?;
-    let init = rc.init_from.as_deref().map(|dir| check_init_from(dir, cfg, &rc.work_dir, vae_sha)).transpose()?;
     let init_sha = init.as_ref().map(|(_, sha)| sha.clone());
     let vars = named_vars(&policy.varmap)?;
     let var_list: Vec<Var> = vars.iter().map(|(_, v)| v.clone()).collect();
