@@ -51,6 +51,11 @@ enum Command {
     /// on train episodes, fork the A* expert from the poses it visited, and
     /// export the result as a dataset (`trainer --extra-data DIR`).
     Takeover(TakeoverArgs),
+    /// Perturbed demonstrations for DART-style training: inject random moves
+    /// into the expert's flight on train episodes, let the A* expert recover
+    /// from there, and export the result as a dataset (`trainer --extra-data
+    /// DIR`). Needs no policy.
+    Perturb(PerturbArgs),
 }
 
 #[derive(Copy, Clone, Debug, PartialEq, Eq, ValueEnum)]
@@ -275,6 +280,32 @@ struct TakeoverArgs {
 }
 
 #[derive(Args, Debug)]
+struct PerturbArgs {
+    /// Output dataset (DIR/train.json with `expert_from`, DIR/images/).
+    #[arg(long, value_name = "DIR")]
+    out: PathBuf,
+    /// Perturb the first N train episodes (those `datagen --split train
+    /// --episodes N` exports). Default: the whole split.
+    #[arg(long)]
+    episodes: Option<usize>,
+    /// Perturbed episodes per demonstration (distinct, seeded fork steps).
+    #[arg(long, default_value_t = 2)]
+    forks: usize,
+    /// Most random moves in a row at one fork (each fork draws 1..=this).
+    #[arg(long, default_value_t = 2)]
+    max_perturbation: usize,
+    #[arg(long, default_value_t = CANONICAL_SEED)]
+    seed: u64,
+    /// Mixed into the seed of the forks and the random moves (another draw
+    /// of perturbations of the same episodes).
+    #[arg(long, default_value_t = 0)]
+    perturb_seed: u64,
+    /// Frame size in pixels (square).
+    #[arg(long, default_value_t = 224)]
+    size: u32,
+}
+
+#[derive(Args, Debug)]
 struct BenchArgs {
     /// Frames to render in the timed loop.
     #[arg(long, default_value_t = 500)]
@@ -304,6 +335,7 @@ where
         Some(Command::Bench(a)) => bench(a),
         Some(Command::Report(a)) => report(a),
         Some(Command::Takeover(a)) => takeover(a),
+        Some(Command::Perturb(a)) => perturb(a),
     }
 }
 
@@ -600,6 +632,54 @@ fn datagen(args: DatagenArgs) -> Result<()> {
         args.out.display(),
         t.elapsed().as_secs_f64(),
         index.display()
+    );
+    Ok(())
+}
+
+/// `sim-client perturb`: the expert's demonstrations with injected random
+/// moves and its recovery (see [`crate::perturb`]), exported like `datagen`.
+fn perturb(args: PerturbArgs) -> Result<()> {
+    use crate::perturb::{perturbed_episodes, PerturbParams, SkippedFork};
+    use rayon::prelude::*;
+    let params = PerturbParams { forks: args.forks, max_perturbation: args.max_perturbation }.check()?;
+    let bench = load_benchmark()?;
+    let episodes = split_episodes(&bench, Split::Train, args.seed, args.episodes)?;
+    let seed = crate::episodes::stream_seed(args.seed, 0x7065_7274, args.perturb_seed); // "pert"
+    let t = Instant::now();
+    let bar = ProgressBar::new(episodes.len() as u64);
+    let forked: Vec<_> = episodes
+        .par_iter()
+        .map(|e| -> Result<_> {
+            let ctx = bench.context(&e.map).with_context(|| format!("episode {}: no map named {:?}", e.id, e.map))?;
+            let r = perturbed_episodes(ctx, &bench.expert, e, params, seed);
+            bar.inc(1);
+            Ok(r)
+        })
+        .collect::<Result<_>>()?;
+    bar.finish_and_clear();
+    let (mut made, mut boxed, mut unplanned) = (Vec::new(), 0, 0);
+    for (eps, skipped) in forked {
+        made.extend(eps);
+        for s in skipped {
+            match s {
+                SkippedFork::Boxed { .. } => boxed += 1,
+                SkippedFork::Unplanned { .. } => unplanned += 1,
+            }
+        }
+    }
+    let camera = CameraParams { width: args.size, height: args.size, ..CameraParams::default() };
+    let r = crate::takeover::write_forked(&bench, made, &args.out, &camera)?;
+    println!(
+        "wrote {} perturbed episodes ({} frames, {} training samples) from {} demonstrations to {} in {:.1} s (index {}); forks skipped: {} without a collision-free move, {} without an expert route",
+        r.episodes,
+        r.frames,
+        r.samples,
+        episodes.len(),
+        args.out.display(),
+        t.elapsed().as_secs_f64(),
+        r.index.display(),
+        boxed,
+        unplanned
     );
     Ok(())
 }

@@ -17,6 +17,7 @@
 //! - [`voting`]: the paper's temporal action voting (action cache m, decay alpha).
 //! - [`consensus`]: sampling consensus (N sampled chunks per step, the most frequent first action).
 //! - [`takeover`]: takeover episodes (the policy flies, the A* expert takes over) for DAgger-style training data.
+//! - [`perturb`]: perturbed demonstrations (random moves injected into the expert's flight, then its recovery), DART-style training data.
 //! - [`imagination`]: PSNR / SSIM of imagined future frames against rendered ones.
 //! - [`report`], [`frames_out`]: the report folder of a run (maps, chart, report.md); `--save-frames` sheets.
 //! - [`cli`]: the `sim-client` command line (in the library so tests can run it as a subprocess).
@@ -51,3 +52,4 @@ pub mod frames_out;
 pub mod voting;
 pub mod consensus;
 pub mod takeover;
+pub mod perturb;

@@ -197,18 +197,41 @@ pub fn export_takeovers(
         made.extend(forked);
         on_rollout();
     }
+    let written = write_forked(bench, made, dir, camera)?;
+    Ok(TakeoverReport {
+        index: written.index,
+        episodes: written.episodes,
+        frames: written.frames,
+        samples: written.samples,
+        unplanned,
+        forks_with_policy_action: known,
+        policy_agreed: agreed,
+    })
+}
+
+/// What [`write_forked`] wrote.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ForkedDataset {
+    pub index: PathBuf,
+    pub episodes: usize,
+    pub frames: usize,
+    /// Steps from `expert_from` on: what the trainer samples.
+    pub samples: usize,
+}
+
+/// Write forked episodes (takeovers, or [`crate::perturb`]'s) under `dir`
+/// like `datagen` (`train.json` with `expert_from`, one PNG per step), in
+/// episode-id order whatever order they were made in.
+pub fn write_forked(bench: &Benchmark, mut made: Vec<TakeoverEpisode>, dir: &Path, camera: &CameraParams) -> Result<ForkedDataset, DatagenError> {
     made.sort_by(|a, b| a.episode.id.cmp(&b.episode.id));
     let expert_from: Vec<usize> = made.iter().map(|t| t.expert_from).collect();
     let made: Vec<Episode> = made.into_iter().map(|t| t.episode).collect();
     let index = export_from(bench, Split::Train, &made, &expert_from, dir, camera, &|| {})?;
-    Ok(TakeoverReport {
+    Ok(ForkedDataset {
         index,
         episodes: made.len(),
         frames: made.iter().map(|e| e.expert_actions.len()).sum(),
         samples: made.iter().zip(&expert_from).map(|(e, k)| e.expert_actions.len() - k).sum(),
-        unplanned,
-        forks_with_policy_action: known,
-        policy_agreed: agreed,
     })
 }
 
