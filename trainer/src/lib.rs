@@ -8,6 +8,7 @@
 //! * [`checkpoint`]: atomic checkpoints with SHA-256 manifests.
 //! * [`init`]: seeded parameter initialisation.
 //! * [`atomic`]: crash-safe file and directory writes.
+//! * [`existing`]: an `--out` that already holds a model (the same run, or refused).
 //! * [`report`]: JSONL log and loss-curve PNG.
 //! * [`synthetic`]: a synthetic dataset in the datagen layout (tests, benchmarks).
 //! * [`pipeline`]: the stages, the training loop, the model directory.
@@ -18,6 +19,7 @@ pub mod cache;
 pub mod checkpoint;
 pub mod data;
 pub mod error;
+pub mod existing;
 pub mod init;
 pub mod optim;
 pub mod pipeline;

@@ -9,6 +9,10 @@
 //! <out>/                           the model directory, written once complete
 //! ```
 //!
+//! An `--out` that already holds a complete model is left as is when its
+//! `trainer.json` records this run's settings, and refused otherwise
+//! (see [`crate::existing`]).
+//!
 //! Every stage is skipped when its output exists (and is current: the latent
 //! cache checks the VAE hash), so rerunning the same command after a crash
 //! redoes only the unfinished work; `--resume` continues stage (d) from its
@@ -36,6 +40,7 @@ use worldfly_model::preprocess::rgb8_to_tensor;
 use crate::data::{load_frame, rng_for, BatchSampler, DataCursor, Dataset, SampleRef, Stream};
 use worldfly_proto::ODOMETRY_FEATURES;
 use crate::error::{Result, TrainerError};
+use crate::existing::{self, OutState};
 use crate::init::seeded_var_builder;
 use crate::optim::{clip_grad_norm, AdamW, AdamWConfig, LrSchedule};
 use crate::report::{self, LogEntry};
@@ -439,8 +444,8 @@ pub fn run(rc: &RunConfig, device: &Device) -> Result<RunSummary> {
             format!("preset {} uses the {} codec, which this trainer cannot fit yet (the LTX-Video VAE port is issue 9)", rc.preset, cfg.codec.name()),
         ));
     };
-    if rc.out.join(mckpt::CONFIG_FILE).is_file() {
-        tracing::info!(out = %rc.out.display(), "model directory already complete: nothing to do");
+    if existing::check_out(rc, mckpt::CONFIG_FILE)? == OutState::SameRun {
+        tracing::info!(out = %rc.out.display(), "model directory already complete, trained with this run's settings: nothing to do");
         return Ok(RunSummary { step: rc.steps, halted: false, model_dir: Some(rc.out.clone()), first_loss: None, last_loss: None, samples_per_s: None, validation: None });
     }
     if rc.export_checkpoint {
@@ -554,7 +559,7 @@ pub fn run(rc: &RunConfig, device: &Device) -> Result<RunSummary> {
         atomic::write_json(&tmp.join("validation.json"), &validation)?;
         let mut record = rc.clone();
         record.progress = false;
-        atomic::write_json(&tmp.join("trainer.json"), &serde_json::json!({"run": record, "summary": {"steps": out.step, "first_loss": out.first_loss, "last_loss": out.last_loss, "samples_per_s": out.samples_per_s}}))
+        atomic::write_json(&tmp.join(existing::RECORD_FILE), &serde_json::json!({"run": record, "summary": {"steps": out.step, "first_loss": out.first_loss, "last_loss": out.last_loss, "samples_per_s": out.samples_per_s}}))
     })?;
     out.model_dir = Some(rc.out.clone());
     out.validation = Some(validation);

@@ -67,9 +67,36 @@ fn short_run_lowers_the_loss_and_writes_a_complete_model_dir() {
         .expect("plan");
     assert_eq!(plans[0].actions.len(), 4);
     assert_eq!(plans[0].future_frames.as_ref().map(|f| f.len()), Some(4));
-    // Rerunning the same command is a no-op: the model directory is complete.
+    // Rerunning the same command is a no-op: the model directory is complete,
+    // and settings that only say how the run is shown or kept do not count.
+    let weights_before = std::fs::read(out.join("model.safetensors")).expect("weights");
     let again = pipeline::run(&rc, &Device::Cpu).expect("rerun");
     assert_eq!(again.model_dir.as_deref(), Some(out.as_path()));
+    let mut shown_otherwise = rc.clone();
+    shown_otherwise.log_every = 5;
+    shown_otherwise.keep_checkpoints = 9;
+    shown_otherwise.resume = true;
+    pipeline::run(&shown_otherwise, &Device::Cpu).expect("rerun with other logging");
+    // A run with other settings is refused by name, not taken for done.
+    let refused = |change: &dyn Fn(&mut RunConfig), expect: &str| {
+        let mut other = rc.clone();
+        change(&mut other);
+        let err = pipeline::run(&other, &Device::Cpu).expect_err("an --out of other settings must be refused");
+        assert!(matches!(err, TrainerError::Config { field: "out", .. }) && err.to_string().contains(expect), "{err}");
+    };
+    refused(&|r| r.seed = 8, "seed: recorded 7, this run 8");
+    refused(&|r| r.steps = 41, "steps: recorded 40, this run 41");
+    refused(&|r| r.init_from = Some(tmp.path().join("elsewhere")), "init_from: recorded null");
+    refused(
+        &|r| {
+            r.export_checkpoint = true;
+            r.resume = true;
+        },
+        "an export writes a new one",
+    );
+    std::fs::remove_file(out.join("trainer.json")).expect("rm trainer.json");
+    refused(&|_| {}, "no trainer.json");
+    assert_eq!(std::fs::read(out.join("model.safetensors")).expect("weights"), weights_before, "a refused run touched the model");
 }
 
 #[test]

@@ -1,0 +1,105 @@
+//! An `--out` that already holds a complete model directory.
+//!
+//! Rerunning a finished command must be cheap and safe (a reproduction script
+//! is run twice, a session restarts), so the trainer does nothing when `--out`
+//! holds the model that this very run would write. But a directory trained
+//! with other settings (another seed, another `--init-from`, more steps) must
+//! not be taken for this run's result: that silently skipped the last line of
+//! a rebuild once. So the directory's `trainer.json` record is compared with
+//! the run, field by field, and any difference is refused, naming the fields.
+//!
+//! Fields that only say where files go or how the run is shown
+//! ([`NOT_MODEL_DEFINING`]) are not compared; path-valued fields compare equal
+//! when both spellings resolve to the same existing path.
+
+use std::path::Path;
+
+use serde_json::Value;
+
+use crate::atomic;
+use crate::error::{Result, TrainerError};
+use crate::pipeline::RunConfig;
+
+/// The record of how a model directory was trained (written last, inside the
+/// atomic directory write, with the run's settings and a summary).
+pub const RECORD_FILE: &str = "trainer.json";
+
+/// `RunConfig` fields that do not change the weights written to `--out`.
+pub const NOT_MODEL_DEFINING: &[&str] =
+    &["out", "work_dir", "resume", "progress", "keep_checkpoints", "log_every", "checkpoint_every", "halt_after_step", "export_checkpoint"];
+
+/// What `--out` holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum OutState {
+    /// No model directory yet: train (or export).
+    Empty,
+    /// The model this run would write, complete: nothing to do.
+    SameRun,
+}
+
+/// Checks `rc.out`: empty, or complete and trained by this run's settings.
+/// Anything else (a model of other settings, an export, a model with no
+/// record) is a [`TrainerError::Config`] on `out` that says what differs.
+pub fn check_out(rc: &RunConfig, config_file: &str) -> Result<OutState> {
+    if !rc.out.join(config_file).is_file() {
+        return Ok(OutState::Empty);
+    }
+    let refuse = |what: String| {
+        TrainerError::config(
+            "out",
+            format!("{} already holds a complete model directory, {what}; choose another --out, or move the directory aside to train it again", rc.out.display()),
+        )
+    };
+    if rc.export_checkpoint {
+        return Err(refuse("and an export writes a new one".into()));
+    }
+    let record_path = rc.out.join(RECORD_FILE);
+    if !record_path.is_file() {
+        return Err(refuse(format!("with no {RECORD_FILE} saying how it was trained, so it can be neither skipped nor replaced")));
+    }
+    let record: Value = atomic::read_json(&record_path)?;
+    let recorded: RunConfig = serde_json::from_value(record.get("run").cloned().unwrap_or(Value::Null))
+        .map_err(|source| TrainerError::Json { path: record_path.clone(), source })?;
+    let mut differences = differing_fields(&recorded, rc);
+    let trained_steps = record.pointer("/summary/steps").and_then(Value::as_u64);
+    if let Some(trained) = trained_steps.filter(|&s| s != rc.steps && differences.iter().all(|d| !d.starts_with("steps:"))) {
+        differences.push(format!("steps: it holds the weights of step {trained} (an --export-checkpoint), this run trains to {}", rc.steps));
+    }
+    if differences.is_empty() {
+        Ok(OutState::SameRun)
+    } else {
+        Err(refuse(format!("trained with other settings ({})", differences.join("; "))))
+    }
+}
+
+/// `field: recorded X, this run Y` for every model-defining field that differs.
+pub fn differing_fields(recorded: &RunConfig, run: &RunConfig) -> Vec<String> {
+    let (Ok(Value::Object(a)), Ok(Value::Object(b))) = (serde_json::to_value(recorded), serde_json::to_value(run)) else {
+        // Both are the same plain struct of scalars and paths: serialising cannot fail.
+        return vec!["the run settings could not be compared".into()];
+    };
+    let mut out = Vec::new();
+    for (key, mine) in &b {
+        if NOT_MODEL_DEFINING.contains(&key.as_str()) {
+            continue;
+        }
+        let theirs = a.get(key).unwrap_or(&Value::Null);
+        if !same_value(theirs, mine) {
+            out.push(format!("{key}: recorded {theirs}, this run {mine}"));
+        }
+    }
+    out
+}
+
+/// Equal JSON, or two strings naming the same existing path.
+fn same_value(a: &Value, b: &Value) -> bool {
+    match (a, b) {
+        (Value::String(x), Value::String(y)) => x == y || same_existing_path(Path::new(x), Path::new(y)),
+        (Value::Array(x), Value::Array(y)) => x.len() == y.len() && x.iter().zip(y).all(|(x, y)| same_value(x, y)),
+        _ => a == b,
+    }
+}
+
+fn same_existing_path(a: &Path, b: &Path) -> bool {
+    matches!((a.canonicalize(), b.canonicalize()), (Ok(x), Ok(y)) if x == y)
+}
