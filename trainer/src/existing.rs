@@ -15,6 +15,7 @@
 use std::path::Path;
 
 use serde_json::Value;
+use worldfly_model::checkpoint::CONFIG_FILE;
 
 use crate::atomic;
 use crate::error::{Result, TrainerError};
@@ -40,8 +41,8 @@ pub enum OutState {
 /// Checks `rc.out`: empty, or complete and trained by this run's settings.
 /// Anything else (a model of other settings, an export, a model with no
 /// record) is a [`TrainerError::Config`] on `out` that says what differs.
-pub fn check_out(rc: &RunConfig, config_file: &str) -> Result<OutState> {
-    if !rc.out.join(config_file).is_file() {
+pub fn check_out(rc: &RunConfig) -> Result<OutState> {
+    if !rc.out.join(CONFIG_FILE).is_file() {
         return Ok(OutState::Empty);
     }
     let refuse = |what: String| {
@@ -62,7 +63,7 @@ pub fn check_out(rc: &RunConfig, config_file: &str) -> Result<OutState> {
         .map_err(|source| TrainerError::Json { path: record_path.clone(), source })?;
     let mut differences = differing_fields(&recorded, rc);
     let trained_steps = record.pointer("/summary/steps").and_then(Value::as_u64);
-    if let Some(trained) = trained_steps.filter(|&s| s != rc.steps && differences.iter().all(|d| !d.starts_with("steps:"))) {
+    if let Some(trained) = trained_steps.filter(|&s| s != rc.steps && recorded.steps == rc.steps) {
         differences.push(format!("steps: it holds the weights of step {trained} (an --export-checkpoint), this run trains to {}", rc.steps));
     }
     if differences.is_empty() {

@@ -444,7 +444,7 @@ pub fn run(rc: &RunConfig, device: &Device) -> Result<RunSummary> {
             format!("preset {} uses the {} codec, which this trainer cannot fit yet (the LTX-Video VAE port is issue 9)", rc.preset, cfg.codec.name()),
         ));
     };
-    if existing::check_out(rc, mckpt::CONFIG_FILE)? == OutState::SameRun {
+    if existing::check_out(rc)? == OutState::SameRun {
         tracing::info!(out = %rc.out.display(), "model directory already complete, trained with this run's settings: nothing to do");
         return Ok(RunSummary { step: rc.steps, halted: false, model_dir: Some(rc.out.clone()), first_loss: None, last_loss: None, samples_per_s: None, validation: None });
     }
