@@ -10,9 +10,8 @@
 //!
 //! Fields that only say where files go or how the run is shown
 //! ([`NOT_MODEL_DEFINING`]) are not compared; path-valued fields compare equal
-//! when both spellings resolve to the same existing path.
-
-use std::path::Path;
+//! when both spellings resolve to the same existing path
+//! ([`crate::settings_diff`]).
 
 use serde_json::Value;
 use worldfly_model::checkpoint::CONFIG_FILE;
@@ -20,6 +19,7 @@ use worldfly_model::checkpoint::CONFIG_FILE;
 use crate::atomic;
 use crate::error::{Result, TrainerError};
 use crate::pipeline::RunConfig;
+use crate::settings_diff::differing_fields;
 
 /// The record of how a model directory was trained (written last, inside the
 /// atomic directory write, with the run's settings and a summary).
@@ -61,7 +61,7 @@ pub fn check_out(rc: &RunConfig) -> Result<OutState> {
     let record: Value = atomic::read_json(&record_path)?;
     let recorded: RunConfig = serde_json::from_value(record.get("run").cloned().unwrap_or(Value::Null))
         .map_err(|source| TrainerError::Json { path: record_path.clone(), source })?;
-    let mut differences = differing_fields(&recorded, rc);
+    let mut differences = differing_fields(&recorded, rc, NOT_MODEL_DEFINING);
     let trained_steps = record.pointer("/summary/steps").and_then(Value::as_u64);
     if let Some(trained) = trained_steps.filter(|&s| s != rc.steps && recorded.steps == rc.steps) {
         differences.push(format!("steps: it holds the weights of step {trained} (an --export-checkpoint), this run trains to {}", rc.steps));
@@ -71,36 +71,4 @@ pub fn check_out(rc: &RunConfig) -> Result<OutState> {
     } else {
         Err(refuse(format!("trained with other settings ({})", differences.join("; "))))
     }
-}
-
-/// `field: recorded X, this run Y` for every model-defining field that differs.
-pub fn differing_fields(recorded: &RunConfig, run: &RunConfig) -> Vec<String> {
-    let (Ok(Value::Object(a)), Ok(Value::Object(b))) = (serde_json::to_value(recorded), serde_json::to_value(run)) else {
-        // Both are the same plain struct of scalars and paths: serialising cannot fail.
-        return vec!["the run settings could not be compared".into()];
-    };
-    let mut out = Vec::new();
-    for (key, mine) in &b {
-        if NOT_MODEL_DEFINING.contains(&key.as_str()) {
-            continue;
-        }
-        let theirs = a.get(key).unwrap_or(&Value::Null);
-        if !same_value(theirs, mine) {
-            out.push(format!("{key}: recorded {theirs}, this run {mine}"));
-        }
-    }
-    out
-}
-
-/// Equal JSON, or two strings naming the same existing path.
-fn same_value(a: &Value, b: &Value) -> bool {
-    match (a, b) {
-        (Value::String(x), Value::String(y)) => x == y || same_existing_path(Path::new(x), Path::new(y)),
-        (Value::Array(x), Value::Array(y)) => x.len() == y.len() && x.iter().zip(y).all(|(x, y)| same_value(x, y)),
-        _ => a == b,
-    }
-}
-
-fn same_existing_path(a: &Path, b: &Path) -> bool {
-    matches!((a.canonicalize(), b.canonicalize()), (Ok(x), Ok(y)) if x == y)
 }

@@ -10,6 +10,7 @@
 //! * [`atomic`]: crash-safe file and directory writes.
 //! * [`existing`]: an `--out` that already holds a model (the same run, or refused).
 //! * [`report`]: JSONL log and loss-curve PNG.
+//! * [`settings_diff`]: which settings differ between two records, with both values.
 //! * [`synthetic`]: a synthetic dataset in the datagen layout (tests, benchmarks).
 //! * [`pipeline`]: the stages, the training loop, the model directory.
 //! * [`validation`]: the validation report (`validation.json`).
@@ -24,6 +25,7 @@ pub mod init;
 pub mod optim;
 pub mod pipeline;
 pub mod report;
+pub mod settings_diff;
 pub mod synthetic;
 pub mod validation;
 

@@ -41,6 +41,7 @@ use crate::data::{load_frame, rng_for, BatchSampler, DataCursor, Dataset, Sample
 use worldfly_proto::ODOMETRY_FEATURES;
 use crate::error::{Result, TrainerError};
 use crate::existing::{self, OutState};
+use crate::settings_diff::differing_fields;
 use crate::init::seeded_var_builder;
 use crate::optim::{clip_grad_norm, AdamW, AdamWConfig, LrSchedule};
 use crate::report::{self, LogEntry};
@@ -300,13 +301,9 @@ fn check_init_from(dir: &Path, cfg: &WorldFlyConfig, work_dir: &Path, vae_sha: &
     comparable.action_noise_scale = cfg.action_noise_scale;
     comparable.action_cache_size = cfg.action_cache_size;
     comparable.action_vote_decay = cfg.action_vote_decay;
-    if comparable != *cfg {
-        let (a, b) = (serde_json::to_value(&comparable).unwrap_or_default(), serde_json::to_value(cfg).unwrap_or_default());
-        let differ: Vec<String> = match (a.as_object(), b.as_object()) {
-            (Some(a), Some(b)) => a.keys().filter(|k| a.get(*k) != b.get(*k)).cloned().collect(),
-            _ => Vec::new(),
-        };
-        return Err(bad(format!("another model than this run's (config.json differs in {}); start from a model of the same preset, variant and conditionings", differ.join(", "))));
+    let differ = differing_fields(&comparable, cfg, &[]);
+    if !differ.is_empty() {
+        return Err(bad(format!("another model than this run's (its config.json differs: {}); start from a model of the same preset, variant and conditionings", differ.join("; "))));
     }
     let same_file = |name: &str, ours: &Path| -> Result<()> {
         let theirs = dir.join(name);

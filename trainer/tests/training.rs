@@ -481,7 +481,7 @@ fn init_from_starts_from_a_trained_model_and_refuses_another_one() {
     common::copy_stages(&base.work_dir, &wrong.work_dir);
     wrong.init_from = Some(other.clone());
     let err = pipeline::run(&wrong, &Device::Cpu).expect_err("another architecture must be refused");
-    assert!(err.to_string().contains("init_from") && err.to_string().contains("history_conditioning"), "{err}");
+    assert!(err.to_string().contains("init_from") && err.to_string().contains("history_conditioning: recorded true, this run false"), "{err}");
     std::fs::copy(base.out.join("config.json"), other.join("config.json")).unwrap();
     std::fs::write(other.join("tokenizer.json"), b"{}").unwrap();
     let err = pipeline::run(&wrong, &Device::Cpu).expect_err("another tokenizer must be refused");
