@@ -284,6 +284,12 @@ fn load_into_varmap(varmap: &VarMap, path: &Path, device: &Device) -> Result<()>
     Ok(())
 }
 
+/// The `config.json` fields that shape training or sampling, not the
+/// weights: an `--init-from` model may differ from this run in them (a
+/// fine-tuning run may change the loss weight or the sampler).
+const NOT_ARCHITECTURE: &[&str] =
+    &["lambda_action", "tau_sampling", "denoising_steps", "action_noise_scale", "action_cache_size", "action_vote_decay"];
+
 /// Checks that `dir` (`--init-from`) holds a model this run can start from
 /// and returns its weights file and their SHA-256: the same architecture
 /// and conditionings as `cfg` (config.json may differ only in the fields
@@ -294,14 +300,7 @@ fn check_init_from(dir: &Path, cfg: &WorldFlyConfig, work_dir: &Path, vae_sha: &
     let field = "init_from";
     let bad = |problem: String| TrainerError::config(field, format!("{}: {problem}", dir.display()));
     let theirs = WorldFlyConfig::from_file(&dir.join(mckpt::CONFIG_FILE)).map_err(|e| bad(format!("not a model directory: {e}")))?;
-    let mut comparable = theirs.clone();
-    comparable.lambda_action = cfg.lambda_action;
-    comparable.tau_sampling = cfg.tau_sampling;
-    comparable.denoising_steps = cfg.denoising_steps;
-    comparable.action_noise_scale = cfg.action_noise_scale;
-    comparable.action_cache_size = cfg.action_cache_size;
-    comparable.action_vote_decay = cfg.action_vote_decay;
-    let differ = differing_fields(&comparable, cfg, &[]);
+    let differ = differing_fields(&theirs, cfg, NOT_ARCHITECTURE);
     if !differ.is_empty() {
         return Err(bad(format!("another model than this run's (its config.json differs: {}); start from a model of the same preset, variant and conditionings", differ.join("; "))));
     }

@@ -476,12 +476,16 @@ fn init_from_starts_from_a_trained_model_and_refuses_another_one() {
     }
     let mut cfg: serde_json::Value = serde_json::from_slice(&std::fs::read(other.join("config.json")).unwrap()).unwrap();
     cfg["history_conditioning"] = true.into();
+    // Training and sampling settings may differ: not named as a difference.
+    cfg["lambda_action"] = 0.25.into();
+    cfg["denoising_steps"] = 3.into();
     std::fs::write(other.join("config.json"), serde_json::to_vec(&cfg).unwrap()).unwrap();
     let mut wrong = common::tiny_run(&data, &tmp.path().join("wrong"), 5);
     common::copy_stages(&base.work_dir, &wrong.work_dir);
     wrong.init_from = Some(other.clone());
     let err = pipeline::run(&wrong, &Device::Cpu).expect_err("another architecture must be refused");
     assert!(err.to_string().contains("init_from") && err.to_string().contains("history_conditioning: recorded true, this run false"), "{err}");
+    assert!(!err.to_string().contains("lambda_action") && !err.to_string().contains("denoising_steps"), "{err}");
     std::fs::copy(base.out.join("config.json"), other.join("config.json")).unwrap();
     std::fs::write(other.join("tokenizer.json"), b"{}").unwrap();
     let err = pipeline::run(&wrong, &Device::Cpu).expect_err("another tokenizer must be refused");
