@@ -13,6 +13,7 @@
 //! * [`settings_diff`]: which settings differ between two records, with both values.
 //! * [`synthetic`]: a synthetic dataset in the datagen layout (tests, benchmarks).
 //! * [`pipeline`]: the stages, the training loop, the model directory.
+//! * [`progress`]: a stage's progress bar, or plain lines with `--no-progress`.
 //! * [`validation`]: the validation report (`validation.json`).
 
 pub mod atomic;
@@ -24,6 +25,7 @@ pub mod existing;
 pub mod init;
 pub mod optim;
 pub mod pipeline;
+pub mod progress;
 pub mod report;
 pub mod settings_diff;
 pub mod synthetic;

@@ -112,7 +112,8 @@ struct Args {
     /// Fraction of training episodes held out for the held-out flow loss.
     #[arg(long, default_value_t = 0.05)]
     holdout_fraction: f64,
-    /// Hide the progress bars.
+    /// Plain progress lines (one per tenth of each stage, on stderr) instead of
+    /// progress bars: for logs, `nohup` and CI.
     #[arg(long)]
     no_progress: bool,
     /// Threads per CPU matmul, 0 = one per core (sets RAYON_NUM_THREADS).

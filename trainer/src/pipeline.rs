@@ -45,6 +45,7 @@ use crate::settings_diff::differing_fields;
 use crate::init::seeded_var_builder;
 use crate::optim::{clip_grad_norm, AdamW, AdamWConfig, LrSchedule};
 use crate::report::{self, LogEntry};
+use crate::progress::StageProgress;
 use crate::validation;
 
 /// Per-preset defaults of the trainer (what `--preset` sets when a flag is not given).
@@ -491,9 +492,9 @@ pub fn run(rc: &RunConfig, device: &Device) -> Result<RunSummary> {
     // (c) Latent caches.
     let prepare = |ds: Dataset, name: &str| -> Result<Prepared> {
         let dir = rc.work_dir.join("latents").join(name);
-        let bar = progress_bar(rc.progress, ds.total_frames as u64, &format!("[c] encoding {name} frames"));
+        let mut bar = StageProgress::new(rc.progress, ds.total_frames as u64, &format!("[c] encoding {name} frames"));
         let (latents, rebuilt) = cache::load_or_build(&dir, &ds, &vae, &vae_sha, device, 16, |done, _| bar.set_position(done as u64))?;
-        bar.finish_and_clear();
+        bar.finish();
         if rebuilt {
             eprintln!("[c] cached {} latents of {name} in {}", latents.len(), dir.display());
         }
@@ -562,17 +563,6 @@ pub fn run(rc: &RunConfig, device: &Device) -> Result<RunSummary> {
     Ok(out)
 }
 
-fn progress_bar(enabled: bool, len: u64, prefix: &str) -> indicatif::ProgressBar {
-    if !enabled {
-        return indicatif::ProgressBar::hidden();
-    }
-    let bar = indicatif::ProgressBar::new(len);
-    let style = indicatif::ProgressStyle::with_template("{prefix} [{elapsed_precise}] {wide_bar} {pos}/{len} (eta {eta}) {msg}")
-        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar());
-    bar.set_style(style);
-    bar.set_prefix(prefix.to_string());
-    bar
-}
 
 fn split_holdout(p: &Prepared, fraction: f64, seed: u64) -> (Vec<SampleRef>, Vec<SampleRef>) {
     use rand::seq::SliceRandom;
@@ -632,7 +622,7 @@ fn fit_vae(rc: &RunConfig, vae_cfg: &worldfly_model::codec::ConvVaeConfig, ds: &
     eprintln!("[b] fitting the VAE on {} frames ({} steps)", train_idx.len(), rc.vae_steps);
     let train_bytes = load(train_idx)?;
     let eval_bytes = load(eval_idx)?;
-    let bar = progress_bar(rc.progress, rc.vae_steps, "[b] VAE");
+    let mut bar = StageProgress::new(rc.progress, rc.vae_steps, "[b] VAE");
     let mut last = f64::NAN;
     for step in 0..rc.vae_steps {
         let mut rng = rng_for(rc.seed, Stream::Vae, step + 1);
@@ -654,7 +644,7 @@ fn fit_vae(rc: &RunConfig, vae_cfg: &worldfly_model::codec::ConvVaeConfig, ds: &
         bar.set_position(step + 1);
         bar.set_message(format!("loss {last:.5}"));
     }
-    bar.finish_and_clear();
+    bar.finish();
     // Latent statistics over (up to 2048 frames of) the training pool, and
     // the reconstruction report; in batches of 16 frames to bound memory.
     let stats_bytes = &train_bytes[..train_bytes.len().min(2048 * frame_bytes)];
@@ -809,8 +799,8 @@ fn train_policy(
         })
     };
 
-    let bar = progress_bar(rc.progress, rc.steps, "[d] train");
-    bar.set_position(start);
+    let mut bar = StageProgress::new(rc.progress, rc.steps, "[d] train");
+    bar.start_at(start);
     let t0 = Instant::now();
     let mut window_t = Instant::now();
     let mut window_samples = 0usize;
@@ -862,7 +852,7 @@ fn train_policy(
             save(done, &policy, &opt, &sampler)?;
         }
     }
-    bar.finish_and_clear();
+    bar.finish();
     let last_loss = log.last().map(|e| e.loss);
     eprintln!("[d] trained {} steps: loss {:?} -> {:?}", rc.steps, first_loss, last_loss);
     let summary = RunSummary { step: rc.steps, halted: false, model_dir: None, first_loss, last_loss, samples_per_s: last_rate, validation: None };
