@@ -113,7 +113,7 @@ struct Args {
     #[arg(long, default_value_t = 0.05)]
     holdout_fraction: f64,
     /// Plain progress lines (one per tenth of each stage, on stderr) instead of
-    /// progress bars: for logs, `nohup` and CI.
+    /// progress bars, also on a terminal (without a terminal they are the default).
     #[arg(long)]
     no_progress: bool,
     /// Threads per CPU matmul, 0 = one per core (sets RAYON_NUM_THREADS).

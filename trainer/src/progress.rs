@@ -1,7 +1,8 @@
 //! Progress of a long stage: an `indicatif` bar on a terminal, or, with
-//! `--no-progress` (logs, `nohup`, CI), one plain line at every tenth of the
-//! stage, so that a stage of an hour (the latent cache of a 4,200-episode
-//! split) is not an hour of silence in the log.
+//! `--no-progress` or when stderr is not a terminal (logs, `nohup`, CI), one
+//! plain line at every tenth of the stage, so that a stage of an hour (the
+//! latent cache of a 4,200-episode split) is not an hour of silence in the
+//! log.
 
 use std::io::Write;
 use std::time::{Duration, Instant};
@@ -29,9 +30,12 @@ struct Lines {
 }
 
 impl StageProgress {
-    /// A bar when `bar` is true, plain lines on stderr otherwise.
+    /// A bar when `bar` is true and stderr is a terminal, plain lines on
+    /// stderr otherwise (a bar into a log file is drawn nowhere, and the
+    /// log would stay empty for the whole stage).
     pub fn new(bar: bool, len: u64, prefix: &str) -> Self {
-        if bar {
+        use std::io::IsTerminal;
+        if bar && std::io::stderr().is_terminal() {
             let b = indicatif::ProgressBar::new(len);
             let style = indicatif::ProgressStyle::with_template("{prefix} [{elapsed_precise}] {wide_bar} {pos}/{len} (eta {eta}) {msg}")
                 .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar());
