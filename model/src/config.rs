@@ -169,6 +169,13 @@ pub struct WorldFlyConfig {
     /// 20 Dec: off. Changes the weights.
     #[serde(default)]
     pub odometry_conditioning: bool,
+    /// With `odometry_conditioning`, read the distance flown since the last
+    /// turn too (`worldfly_proto::Odometry::leg_distance_m`;
+    /// `transformer::DualBranchConfig::odometry_leg`; not the paper's).
+    /// Every plan request's odometry must then carry it. Absent in configs
+    /// written before 21 Dec, evening: off. Changes the weights.
+    #[serde(default)]
+    pub odometry_leg: bool,
     /// Standard deviation of the action noise the sampler starts from
     /// (tau = 1). 1 is the trained prior (the paper's sampler); below 1 is
     /// the "temperature" knob of flow / diffusion policies: samples move
@@ -224,6 +231,7 @@ impl WorldFlyConfig {
             pooled_text: false,
             history_conditioning: false,
             odometry_conditioning: false,
+            odometry_leg: false,
             action_noise_scale: 1.0,
             action_normalizer: ActionNormalizer::from_table(),
             text,
@@ -278,6 +286,7 @@ impl WorldFlyConfig {
             pooled_text: false,
             history_conditioning: false,
             odometry_conditioning: false,
+            odometry_leg: false,
             action_noise_scale: 1.0,
             action_normalizer: ActionNormalizer::from_table(),
             text,
@@ -326,6 +335,7 @@ impl WorldFlyConfig {
             pooled_text: false,
             history_conditioning: false,
             odometry_conditioning: false,
+            odometry_leg: false,
             action_noise_scale: 1.0,
             action_normalizer: ActionNormalizer::from_table(),
             text,
@@ -401,6 +411,7 @@ impl WorldFlyConfig {
             pooled_text: self.pooled_text,
             history_conditioning: self.history_conditioning,
             odometry_conditioning: self.odometry_conditioning,
+            odometry_leg: self.odometry_leg,
         }
     }
 
@@ -429,6 +440,9 @@ impl WorldFlyConfig {
         }
         if !self.action_noise_scale.is_finite() || self.action_noise_scale < 0.0 {
             return Err(ModelError::config("action_noise_scale", "must be a finite number >= 0"));
+        }
+        if self.odometry_leg && !self.odometry_conditioning {
+            return Err(ModelError::config("odometry_leg", "needs odometry_conditioning: the leg distance is one of the odometry features"));
         }
         if !self.lambda_action.is_finite() || self.lambda_action < 0.0 {
             return Err(ModelError::config("lambda_action", "must be finite and >= 0"));

@@ -31,7 +31,7 @@ use crate::error::ModelError;
 use crate::flow::{decode_actions, euler_sample, seeded_normal, PlannedAction};
 use crate::text::{InstructionTokenizer, T5TextEncoder, TokenizedInstruction};
 use crate::transformer::DualBranchTransformer;
-use worldfly_proto::{Odometry, ODOMETRY_FEATURES};
+use worldfly_proto::{odometry_feature_count, Odometry};
 
 /// Sentences the tokenizer of an untrained model ([`WorldFly::write_untrained`])
 /// is fitted on.
@@ -422,8 +422,17 @@ impl WorldFly {
                     format!("{} history latents, the model takes {}", r.history.len(), self.cfg.history_length),
                 ));
             }
-            if self.cfg.odometry_conditioning && r.odometry.is_none() {
-                return Err(ModelError::input("odometry", "required: the model was trained with odometry_conditioning"));
+            if self.cfg.odometry_conditioning {
+                match r.odometry {
+                    None => return Err(ModelError::input("odometry", "required: the model was trained with odometry_conditioning")),
+                    Some(o) if self.cfg.odometry_leg && o.leg_distance_m.is_none() => {
+                        return Err(ModelError::input(
+                            "odometry.leg_distance_m",
+                            "required: the model was trained with odometry_leg (the distance flown since the last turn)",
+                        ))
+                    }
+                    Some(_) => {}
+                }
             }
             steps_of.push(s);
         }
@@ -478,8 +487,14 @@ impl WorldFly {
             hist.push(stacked);
         }
         let odometry = if cfg.odometry_conditioning {
-            let features: Vec<f32> = batch.iter().flat_map(|r| r.odometry.unwrap_or_default().features()).collect();
-            Some(Tensor::from_vec(features, (b, ODOMETRY_FEATURES), dev)?)
+            let n = odometry_feature_count(cfg.odometry_leg);
+            let mut features = Vec::with_capacity(b * n);
+            for r in batch {
+                // Presence was checked per request in `plan`.
+                let f = r.odometry.and_then(|o| o.features(cfg.odometry_leg));
+                features.extend(f.ok_or_else(|| ModelError::input("odometry", "internal: missing after validation"))?);
+            }
+            Some(Tensor::from_vec(features, (b, n), dev)?)
         } else {
             None
         };

@@ -123,7 +123,7 @@ fn an_odometry_conditioned_model_needs_odometry_and_plans_by_it() {
     let r = request(&cfg, "fly forward for about 60 meters and stop", 1, 4, false);
     let err = model.plan(std::slice::from_ref(&r)).unwrap_err();
     assert!(matches!(err, worldfly_model::ModelError::Input { field: "odometry", .. }), "{err}");
-    let with = |distance_m: f32| PlanInput { odometry: Some(Odometry { distance_m, turned_deg: 90.0 }), ..r.clone() };
+    let with = |distance_m: f32| PlanInput { odometry: Some(Odometry { distance_m, turned_deg: 90.0, leg_distance_m: None }), ..r.clone() };
     let (near, far) = (model.plan(&[with(10.0)]).unwrap(), model.plan(&[with(150.0)]).unwrap());
     assert!(max_diff(&vectors(&near[0]), &vectors(&far[0])) > 1e-5);
     // In a batch each request keeps its own odometry.
@@ -133,6 +133,24 @@ fn an_odometry_conditioned_model_needs_odometry_and_plans_by_it() {
     // A model without the option ignores it.
     let plain = WorldFly::random_init(WorldFlyConfig::tiny(), tokenizer(), &Device::Cpu, 7).unwrap();
     assert_eq!(vectors(&plain.plan(&[with(10.0)]).unwrap()[0]), vectors(&plain.plan(&[r]).unwrap()[0]));
+}
+
+#[test]
+fn a_leg_odometry_model_needs_the_leg_distance_and_plans_by_it() {
+    let cfg = WorldFlyConfig { odometry_conditioning: true, odometry_leg: true, ..WorldFlyConfig::tiny() };
+    let model = WorldFly::random_init(cfg.clone(), tokenizer(), &Device::Cpu, 7).unwrap();
+    let r = request(&cfg, "fly forward for about 60 meters, turn left and stop", 1, 4, false);
+    let with = |leg_distance_m: Option<f32>| PlanInput { odometry: Some(Odometry { distance_m: 150.0, turned_deg: 90.0, leg_distance_m }), ..r.clone() };
+    let err = model.plan(&[with(None)]).unwrap_err();
+    assert!(matches!(err, worldfly_model::ModelError::Input { field: "odometry.leg_distance_m", .. }), "{err}");
+    // Same path and yaw, another leg: another plan.
+    let (start, along) = (model.plan(&[with(Some(0.0))]).unwrap(), model.plan(&[with(Some(60.0))]).unwrap());
+    assert!(max_diff(&vectors(&start[0]), &vectors(&along[0])) > 1e-5);
+    // The first layer reads three sinusoid blocks, and the option is checked.
+    let params = |c: &WorldFlyConfig| c.dual_branch().action_params();
+    assert!(params(&cfg) > params(&WorldFlyConfig { odometry_leg: false, ..cfg.clone() }));
+    let err = WorldFlyConfig { odometry_conditioning: false, ..cfg }.validate().unwrap_err();
+    assert!(err.to_string().contains("odometry_leg"), "{err}");
 }
 
 #[test]

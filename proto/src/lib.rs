@@ -24,5 +24,5 @@ pub mod v1 {
 /// The encoded `FileDescriptorSet` of `worldfly.v1`, for `tonic-reflection`.
 pub const FILE_DESCRIPTOR_SET: &[u8] = tonic::include_file_descriptor_set!("worldfly_v1_descriptor");
 
-pub use odometry::{Odometry, ODOMETRY_FEATURES};
+pub use odometry::{odometry_feature_count, Odometry, ODOMETRY_FEATURES, ODOMETRY_LEG_FEATURES};
 pub use action::{decode_action, DecodedAction, Motion, Primitive, ACTION_DIM, NUM_PRIMITIVES};

@@ -20,7 +20,7 @@ fn plan_request_with_three_rgb8_frames_round_trips_through_prost() {
         options: Some(PlanOptions { denoising_steps: Some(10), return_future_frames: true, seed: Some(42) }),
         episode_id: "easy-0007".into(),
         step: 3,
-        odometry: Some(worldfly_proto::v1::Odometry { distance_m: 27.0, turned_deg: 90.0 }),
+        odometry: Some(worldfly_proto::v1::Odometry { distance_m: 27.0, turned_deg: 90.0, leg_distance_m: Some(9.0) }),
     };
     let bytes = request.encode_to_vec();
     assert!(bytes.len() > 3 * 224 * 224 * 3, "frames are carried raw");

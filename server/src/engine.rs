@@ -61,6 +61,8 @@ pub struct ModelSummary {
     pub action_noise_scale: f64,
     /// The model reads PlanRequest.odometry.
     pub odometry_conditioning: bool,
+    /// The model reads Odometry.leg_distance_m too.
+    pub odometry_leg: bool,
 }
 
 impl ModelSummary {
@@ -95,6 +97,7 @@ impl ModelSummary {
             supports_future_frames: self.supports_future_frames,
             action_noise_scale: Some(self.action_noise_scale),
             odometry_conditioning: self.odometry_conditioning,
+            odometry_leg: self.odometry_leg,
         }
     }
 
@@ -108,6 +111,7 @@ impl ModelSummary {
             model_width: self.image_width as u32,
             model_height: self.image_height as u32,
             odometry_required: self.odometry_conditioning,
+            odometry_leg_required: self.odometry_leg,
         }
     }
 
@@ -197,6 +201,7 @@ pub fn load(args: &ServerArgs) -> anyhow::Result<Loaded> {
         supports_future_frames: cfg.variant.has_world_branch(),
         action_noise_scale: cfg.action_noise_scale,
         odometry_conditioning: cfg.odometry_conditioning,
+        odometry_leg: cfg.odometry_leg,
     };
     let mut backend = ModelBackend::new(model, args.text_cache_size, args.frame_cache_size);
     tracing::info!(model = %summary.model_id, sha256 = %summary.model_sha256, action_noise_scale = summary.action_noise_scale, load_ms = started.elapsed().as_millis() as u64, "model loaded");
@@ -263,7 +268,7 @@ impl ModelBackend {
             denoising_steps: Some(1),
             seed: 0,
             return_future_frames: cfg.variant.has_world_branch(),
-            odometry: Some(Odometry::default()),
+            odometry: Some(Odometry::AT_START),
         }])?;
         Ok(())
     }

@@ -28,6 +28,9 @@ pub struct Limits {
     pub model_height: u32,
     /// The model reads odometry (`odometry_conditioning`): requests must carry it.
     pub odometry_required: bool,
+    /// The model reads the leg distance too (`odometry_leg`): the odometry
+    /// must carry `leg_distance_m`.
+    pub odometry_leg_required: bool,
 }
 
 /// A validated request, frames decoded and resized to the model's resolution.
@@ -113,6 +116,12 @@ pub fn validate(request: PlanRequest, limits: &Limits) -> Result<PlanJob, PlanEr
         }
         None => None,
     };
+    if limits.odometry_leg_required && odometry.is_some_and(|o| o.leg_distance_m.is_none()) {
+        return Err(PlanError::invalid(
+            "odometry.leg_distance_m",
+            "required: the model was trained with odometry_leg (InfoResponse.odometry_leg); send the distance flown since the yaw last changed",
+        ));
+    }
     let seed = options.seed.unwrap_or_else(|| default_seed(&request.episode_id, request.step));
     Ok(PlanJob {
         instruction: instruction.to_string(),
@@ -141,6 +150,7 @@ mod tests {
             model_width: 8,
             model_height: 8,
             odometry_required: false,
+            odometry_leg_required: false,
         }
     }
 
@@ -194,7 +204,7 @@ mod tests {
         let mut r = request();
         r.frames[1].data.pop();
         assert_eq!(field(r), "frames[1].data");
-        let odometry = |distance_m| Some(v1::Odometry { distance_m, turned_deg: 30.0 });
+        let odometry = |distance_m| Some(v1::Odometry { distance_m, turned_deg: 30.0, leg_distance_m: None });
         assert_eq!(field(PlanRequest { odometry: odometry(-3.0), ..request() }), "odometry.distance_m");
     }
 
@@ -205,8 +215,26 @@ mod tests {
             Err(PlanError::InvalidArgument { field, .. }) => assert_eq!(field, "odometry"),
             other => panic!("expected InvalidArgument, got {other:?}"),
         }
-        let with = PlanRequest { odometry: Some(v1::Odometry { distance_m: 42.0, turned_deg: 90.0 }), ..request() };
-        assert_eq!(validate(with.clone(), &needs).unwrap().odometry, Some(Odometry { distance_m: 42.0, turned_deg: 90.0 }));
+        let with = PlanRequest { odometry: Some(v1::Odometry { distance_m: 42.0, turned_deg: 90.0, leg_distance_m: None }), ..request() };
+        assert_eq!(
+            validate(with.clone(), &needs).unwrap().odometry,
+            Some(Odometry { distance_m: 42.0, turned_deg: 90.0, leg_distance_m: None })
+        );
         assert_eq!(validate(request(), &limits()).unwrap().odometry, None);
+    }
+
+    #[test]
+    fn the_leg_distance_is_required_only_by_a_model_trained_with_it() {
+        let needs = Limits { odometry_required: true, odometry_leg_required: true, ..limits() };
+        let odometry = |leg_distance_m| Some(v1::Odometry { distance_m: 42.0, turned_deg: 90.0, leg_distance_m });
+        match validate(PlanRequest { odometry: odometry(None), ..request() }, &needs) {
+            Err(PlanError::InvalidArgument { field, .. }) => assert_eq!(field, "odometry.leg_distance_m"),
+            other => panic!("expected InvalidArgument, got {other:?}"),
+        }
+        let job = validate(PlanRequest { odometry: odometry(Some(12.0)), ..request() }, &needs).unwrap();
+        assert_eq!(job.odometry.and_then(|o| o.leg_distance_m), Some(12.0));
+        // A model without the leg ignores a sent one.
+        let plain = Limits { odometry_required: true, ..limits() };
+        assert!(validate(PlanRequest { odometry: odometry(Some(12.0)), ..request() }, &plain).is_ok());
     }
 }

@@ -86,7 +86,7 @@ def main():
             episode_id="python-client", step=0)
         if info.odometry_conditioning:
             # Such a model refuses a Plan without it; at step 0 nothing has been flown yet.
-            request.odometry.CopyFrom(pb.Odometry(distance_m=0.0, turned_deg=0.0))
+            request.odometry.CopyFrom(pb.Odometry(distance_m=0.0, turned_deg=0.0, leg_distance_m=0.0))
         response = planner.Plan(request, metadata=metadata, timeout=60)
         assert len(response.actions) == info.chunk_length, f"got {len(response.actions)} actions"
         for a in response.actions:

@@ -40,7 +40,7 @@ async fn the_bundled_model_loads_and_plans() {
         let refused = c.plan(request.clone()).await.expect_err("a Plan without odometry is refused");
         assert_eq!(refused.code(), tonic::Code::InvalidArgument);
         assert!(refused.message().starts_with("odometry"), "{}", refused.message());
-        PlanRequest { odometry: Some(Odometry { distance_m: 0.0, turned_deg: 0.0 }), ..request }
+        PlanRequest { odometry: Some(Odometry { distance_m: 0.0, turned_deg: 0.0, leg_distance_m: None }), ..request }
     } else {
         request
     };

@@ -60,29 +60,36 @@ fn poses_of_tiny_episode(e: usize) -> [[f64; 3]; 3] {
 /// `trainer/scripts/input_ablation.py` (the issue-5 diagnostic) runs against a
 /// real server: four conditions, accuracies in [0, 1], the true condition
 /// unchanged against itself, and a bad `--samples` refused by name; against
-/// a model trained with odometry too (which refuses a Plan without it).
+/// a model trained with odometry too (which refuses a Plan without it), and
+/// one trained with the leg distance as well.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn input_ablation_script_reports_every_condition() {
     let plain = tiny_model_dir();
     input_ablation_against(plain.path()).await;
     let odometry = tempfile::tempdir().unwrap();
     let cfg = worldfly_model::WorldFlyConfig { odometry_conditioning: true, ..worldfly_model::WorldFlyConfig::tiny() };
-    worldfly_model::plan::WorldFly::write_untrained(odometry.path(), cfg, 7).unwrap();
+    worldfly_model::plan::WorldFly::write_untrained(odometry.path(), cfg.clone(), 7).unwrap();
     input_ablation_against(odometry.path()).await;
+    let leg = tempfile::tempdir().unwrap();
+    worldfly_model::plan::WorldFly::write_untrained(leg.path(), worldfly_model::WorldFlyConfig { odometry_leg: true, ..cfg }, 7).unwrap();
+    input_ablation_against(leg.path()).await;
 }
 
 /// The script's odometry is the sim-client's: `odometry_of` on a dataset
-/// episode's poses equals `worldfly_proto::Odometry::from_poses`.
+/// episode's poses equals `worldfly_proto::Odometry::from_poses`, the leg
+/// distance included.
 #[test]
 fn input_ablation_odometry_matches_the_sim_client() {
     let pos = poses_of_tiny_episode(1);
-    let yaw = [0.0, 3.0, -3.0]; // the second turn wraps across pi
+    // No turn, then one across the +-pi seam: the leg is the whole path at
+    // step 1 and restarts at 0 m at step 2.
+    let yaw = [3.0, 3.0, -3.0];
     let scripts = concat!(env!("CARGO_MANIFEST_DIR"), "/../trainer/scripts");
     let program = format!(
         "import sys; sys.path.insert(0, {scripts:?}); import input_ablation as a\n\
          class Pb:\n    Odometry = staticmethod(lambda **kw: kw)\n\
          ep = {{'pos': {pos:?}, 'yaw': {yaw:?}}}\n\
-         for t in range(3):\n    o = a.odometry_of(Pb, ep, t); print(o['distance_m'], o['turned_deg'])"
+         for t in range(3):\n    o = a.odometry_of(Pb, ep, t); print(o['distance_m'], o['turned_deg'], o['leg_distance_m'])"
     );
     let output = Command::new("python3").args(["-c", &program]).output().expect("python3 runs");
     assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
@@ -93,6 +100,7 @@ fn input_ablation_odometry_matches_the_sim_client() {
         let want = worldfly_proto::Odometry::from_poses(&pos[..=t], &yaw[..=t]);
         assert!((got[0] - want.distance_m as f64).abs() < 1e-3, "step {t}: {got:?} vs {want:?}");
         assert!((got[1] - want.turned_deg as f64).abs() < 1e-3, "step {t}: {got:?} vs {want:?}");
+        assert!((got[2] - want.leg_distance_m.unwrap() as f64).abs() < 1e-3, "step {t}: {got:?} vs {want:?}");
     }
 }
 

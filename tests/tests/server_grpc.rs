@@ -113,8 +113,8 @@ async fn every_bad_input_is_invalid_argument_naming_the_field_and_the_server_kee
         cases.push(("options.denoising_steps", r));
     }
     // Odometry is optional for this model, but what is sent must be sane.
-    cases.push(("odometry.distance_m", PlanRequest { odometry: Some(Odometry { distance_m: f32::NAN, turned_deg: 0.0 }), ..good.clone() }));
-    cases.push(("odometry.turned_deg", PlanRequest { odometry: Some(Odometry { distance_m: 3.0, turned_deg: -30.0 }), ..good.clone() }));
+    cases.push(("odometry.distance_m", PlanRequest { odometry: Some(Odometry { distance_m: f32::NAN, turned_deg: 0.0, leg_distance_m: None }), ..good.clone() }));
+    cases.push(("odometry.turned_deg", PlanRequest { odometry: Some(Odometry { distance_m: 3.0, turned_deg: -30.0, leg_distance_m: None }), ..good.clone() }));
     for (field, r) in cases {
         let status = c.plan(r).await.expect_err(field);
         assert_eq!(status.code(), Code::InvalidArgument, "{field}: {status:?}");
@@ -305,7 +305,7 @@ async fn an_odometry_model_requires_odometry_and_answers_by_it() {
     let status = c.plan(bare.clone()).await.expect_err("no odometry");
     assert_eq!(status.code(), Code::InvalidArgument, "{status:?}");
     assert!(status.message().starts_with("odometry:"), "{:?}", status.message());
-    let flown = |distance_m| PlanRequest { odometry: Some(Odometry { distance_m, turned_deg: 90.0 }), ..bare.clone() };
+    let flown = |distance_m| PlanRequest { odometry: Some(Odometry { distance_m, turned_deg: 90.0, leg_distance_m: None }), ..bare.clone() };
     let near = c.plan(flown(10.0)).await.unwrap().into_inner();
     let far = c.plan(flown(160.0)).await.unwrap().into_inner();
     assert_eq!(near.actions.len(), 4);
@@ -315,4 +315,27 @@ async fn an_odometry_model_requires_odometry_and_answers_by_it() {
     let plain = tiny_model_dir();
     let server = start_server(plain.path(), |_| {}).await;
     assert!(!client(server.grpc_addr).await.info(InfoRequest {}).await.unwrap().into_inner().odometry_conditioning);
+}
+
+/// A model trained with `odometry_leg` says so in Info, refuses odometry
+/// without the leg distance (naming the field), and plans by the leg sent.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_leg_odometry_model_requires_the_leg_distance_and_answers_by_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = worldfly_model::WorldFlyConfig { odometry_conditioning: true, odometry_leg: true, ..worldfly_model::WorldFlyConfig::tiny() };
+    worldfly_model::plan::WorldFly::write_untrained(dir.path(), cfg, 7).unwrap();
+    let server = start_server(dir.path(), |_| {}).await;
+    let mut c = client(server.grpc_addr).await;
+    let info = c.info(InfoRequest {}).await.unwrap().into_inner();
+    assert!(info.odometry_conditioning && info.odometry_leg, "{info:?}");
+    let bare = request(rgb8_frames(32, 32, 3));
+    let on_leg = |leg_distance_m| PlanRequest { odometry: Some(Odometry { distance_m: 120.0, turned_deg: 90.0, leg_distance_m }), ..bare.clone() };
+    let status = c.plan(on_leg(None)).await.expect_err("no leg distance");
+    assert_eq!(status.code(), Code::InvalidArgument, "{status:?}");
+    assert!(status.message().starts_with("odometry.leg_distance_m:"), "{:?}", status.message());
+    let status = c.plan(on_leg(Some(130.0))).await.expect_err("a leg longer than the path");
+    assert!(status.message().starts_with("odometry.leg_distance_m:"), "{:?}", status.message());
+    let turned = c.plan(on_leg(Some(0.0))).await.unwrap().into_inner();
+    let along = c.plan(on_leg(Some(60.0))).await.unwrap().into_inner();
+    assert_ne!(turned.actions, along.actions, "the leg distance must reach the plan");
 }

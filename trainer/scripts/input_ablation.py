@@ -91,15 +91,21 @@ def expert_chunk(ep, t):
 
 
 def odometry_of(pb, ep, t):
-    """What the sim-client sends at step t: the distance flown and the yaw
-    turned over the poses 0 ..= t (`worldfly_proto::Odometry::from_poses`)."""
+    """What the sim-client sends at step t: the distance flown, the yaw
+    turned and the distance flown since the yaw last changed, over the poses
+    0 ..= t (`worldfly_proto::Odometry::from_poses`). A model without
+    odometry_leg ignores the leg distance."""
     pos, yaw = ep["pos"][:t + 1], ep["yaw"][:t + 1]
-    distance = sum(math.dist(a, b) for a, b in zip(pos, pos[1:]))
-    turned = 0.0
-    for a, b in zip(yaw, yaw[1:]):
+    steps = [math.dist(a, b) for a, b in zip(pos, pos[1:])]
+    turned, leg_start = 0.0, 0
+    for i, (a, b) in enumerate(zip(yaw, yaw[1:])):
         d = (b - a) % math.tau
-        turned += min(d, math.tau - d)
-    return pb.Odometry(distance_m=distance, turned_deg=math.degrees(turned))
+        change = min(d, math.tau - d)
+        turned += change
+        if change > 1e-6:
+            leg_start = i + 1
+    return pb.Odometry(distance_m=sum(steps), turned_deg=math.degrees(turned),
+                       leg_distance_m=sum(steps[leg_start:]))
 
 
 def plan(planner, pb, instruction, frames, seed, steps, odometry=None):

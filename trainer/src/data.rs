@@ -387,8 +387,8 @@ impl Dataset {
         self.episodes.iter().map(|e| e.instruction.clone()).collect()
     }
 
-    /// The odometry at a sample's step: distance flown and yaw turned over
-    /// the episode's poses `0 ..= t` (`worldfly_proto::Odometry::from_poses`,
+    /// The odometry at a sample's step: distance flown, yaw turned and the
+    /// current leg's distance over the episode's poses `0 ..= t` (`worldfly_proto::Odometry::from_poses`,
     /// the function the sim-client applies to its UAV's poses).
     pub fn odometry(&self, s: SampleRef) -> Result<Odometry> {
         let ep = self.episode_of(s)?;

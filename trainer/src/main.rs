@@ -173,6 +173,15 @@ struct Args {
     /// [default: off, the paper's model].
     #[arg(long)]
     odometry_conditioning: bool,
+    /// With --odometry-conditioning, add the distance flown since the last
+    /// turn (the current straight leg) as a third odometry feature: the
+    /// instructions give each leg's length ("head straight on for about 175
+    /// meters, then ..."), which the distance since the start shows only
+    /// summed over the legs before. Every Plan's odometry must then carry
+    /// `leg_distance_m` (sim-client sends it). Recorded in config.json and
+    /// the checkpoints [default: off; not in the paper].
+    #[arg(long, requires = "odometry_conditioning")]
+    odometry_leg: bool,
     /// Start training from this trained model directory's weights instead
     /// of fresh ones (fine-tuning, e.g. a DAgger round: `--extra-data` from
     /// `sim-client takeover`, a lower --lr); optimizer and schedule start
@@ -232,6 +241,7 @@ fn main() -> anyhow::Result<()> {
         pooled_text: a.pooled_text,
         history_conditioning: a.history_conditioning,
         odometry_conditioning: a.odometry_conditioning,
+        odometry_leg: a.odometry_leg,
         init_from: a.init_from,
         halt_after_step: a.halt_after_step,
         progress: !a.no_progress,

@@ -38,7 +38,7 @@ use crate::cache::{self, LatentStore};
 use crate::checkpoint;
 use worldfly_model::preprocess::rgb8_to_tensor;
 use crate::data::{load_frame, rng_for, BatchSampler, DataCursor, Dataset, SampleRef, Stream};
-use worldfly_proto::ODOMETRY_FEATURES;
+use worldfly_proto::odometry_feature_count;
 use crate::error::{Result, TrainerError};
 use crate::existing::{self, OutState};
 use crate::settings_diff::differing_fields;
@@ -157,6 +157,12 @@ pub struct RunConfig {
     /// checkpoint.
     #[serde(default)]
     pub odometry_conditioning: bool,
+    /// `--odometry-leg`: with `odometry_conditioning`, the distance flown
+    /// since the last turn as a third odometry feature
+    /// (`WorldFlyConfig::odometry_leg`). Recorded in config.json and in
+    /// every checkpoint.
+    #[serde(default)]
+    pub odometry_leg: bool,
     /// `--init-from MODEL_DIR`: start stage (d) from a trained model
     /// directory's policy weights instead of fresh seeded ones (fine-tuning,
     /// e.g. a DAgger round on `sim-client takeover` data); the optimizer and
@@ -215,6 +221,10 @@ pub struct TrainState {
     /// Whether the adaLNs read the odometry (checkpoints before 20 Dec: no).
     #[serde(default)]
     pub odometry_conditioning: bool,
+    /// Whether the odometry includes the leg distance (checkpoints before
+    /// 21 Dec, evening: no).
+    #[serde(default)]
+    pub odometry_leg: bool,
     /// SHA-256 of the `--init-from` weights the run started from (None:
     /// fresh seeded weights, as every checkpoint before 20 Dec).
     #[serde(default)]
@@ -378,11 +388,14 @@ pub(crate) fn make_batch(p: &Prepared, samples: &[SampleRef], cfg: &WorldFlyConf
     let mut fut = Vec::with_capacity(samples.len());
     let mut chunks = Vec::with_capacity(samples.len());
     let mut toks = Vec::with_capacity(samples.len());
-    let mut odometry = Vec::with_capacity(samples.len() * ODOMETRY_FEATURES);
+    let odometry_features = odometry_feature_count(cfg.odometry_leg);
+    let mut odometry = Vec::with_capacity(samples.len() * odometry_features);
     for s in samples {
         let parts = p.ds.parts(*s, cfg.history_length, cfg.chunk_length)?;
         if cfg.odometry_conditioning {
-            odometry.extend(p.ds.odometry(*s)?.features());
+            let features = p.ds.odometry(*s)?.features(cfg.odometry_leg);
+            // `Odometry::from_poses` always fills the leg distance.
+            odometry.extend(features.ok_or_else(|| TrainerError::Run("internal: odometry without its leg distance".into()))?);
         }
         hist.push(parts.history);
         fut.push(parts.future);
@@ -394,7 +407,7 @@ pub(crate) fn make_batch(p: &Prepared, samples: &[SampleRef], cfg: &WorldFlyConf
     let future = if cfg.variant.has_world_branch() { Some(p.latents.gather(&fut, device)?) } else { None };
     let actions = cfg.action_normalizer.targets_tensor(&chunks, device)?;
     let odometry = if cfg.odometry_conditioning {
-        Some(Tensor::from_vec(odometry, (samples.len(), ODOMETRY_FEATURES), device)?)
+        Some(Tensor::from_vec(odometry, (samples.len(), odometry_features), device)?)
     } else {
         None
     };
@@ -434,6 +447,7 @@ pub fn run(rc: &RunConfig, device: &Device) -> Result<RunSummary> {
     cfg.pooled_text |= rc.pooled_text;
     cfg.history_conditioning |= rc.history_conditioning;
     cfg.odometry_conditioning |= rc.odometry_conditioning;
+    cfg.odometry_leg |= rc.odometry_leg;
     cfg.validate()?;
     let CodecConfig::ConvVae(vae_cfg) = cfg.codec.clone() else {
         return Err(TrainerError::config(
@@ -723,6 +737,8 @@ fn train_policy(
             expect("history_conditioning", state.history_conditioning == cfg.history_conditioning, history_flag.into())?;
             let odometry_flag = if state.odometry_conditioning { "--odometry-conditioning" } else { "no --odometry-conditioning" };
             expect("odometry_conditioning", state.odometry_conditioning == cfg.odometry_conditioning, odometry_flag.into())?;
+            let leg_flag = if state.odometry_leg { "--odometry-leg" } else { "no --odometry-leg" };
+            expect("odometry_leg", state.odometry_leg == cfg.odometry_leg, leg_flag.into())?;
             let init_detail = state.init_from_sha256.as_deref().map_or("fresh weights (no --init-from)".into(), |s| format!("--init-from weights of sha256 {s}"));
             expect("init_from", state.init_from_sha256 == init_sha, init_detail)?;
             load_into_varmap(&policy.varmap, &dir.join("model.safetensors"), device)?;
@@ -789,6 +805,7 @@ fn train_policy(
             pooled_text: cfg.pooled_text,
             history_conditioning: cfg.history_conditioning,
             odometry_conditioning: cfg.odometry_conditioning,
+            odometry_leg: cfg.odometry_leg,
             init_from_sha256: init_sha.clone(),
         };
         checkpoint::write(&ckpt_root, step, rc.keep_checkpoints, |d| {

@@ -213,13 +213,21 @@ fn lambda_action_weights_the_loss_and_is_checked_on_resume() {
 /// stages, seed and batches) with `change` applied, halted after 6 of 8
 /// steps: the first log lines of both, and the changed run's config.
 fn first_update_with_and_without(tmp: &Path, data: &Path, change: impl Fn(&mut RunConfig)) -> (LogEntry, LogEntry, RunConfig) {
+    first_update_between(tmp, data, |_| {}, change)
+}
+
+/// [`first_update_with_and_without`] from a base run with `base` applied
+/// (to both runs) instead of the defaults.
+fn first_update_between(tmp: &Path, data: &Path, base_change: impl Fn(&mut RunConfig), change: impl Fn(&mut RunConfig)) -> (LogEntry, LogEntry, RunConfig) {
     let mut base = common::tiny_run(data, &tmp.join("default"), 8);
+    base_change(&mut base);
     base.vae_steps = 2;
     base.halt_after_step = Some(1);
     pipeline::run(&base, &Device::Cpu).expect("run with the defaults");
     let mut rc = common::tiny_run(data, &tmp.join("changed"), 8);
     common::copy_stages(&base.work_dir, &rc.work_dir);
     rc.vae_steps = 2;
+    base_change(&mut rc);
     change(&mut rc);
     rc.halt_after_step = Some(6);
     pipeline::run(&rc, &Device::Cpu).expect("halted run with the setting changed");
@@ -306,6 +314,32 @@ fn odometry_conditioning_adds_the_odometry_mlp_and_is_checked_on_resume() {
     global_conditioning_is_trained_recorded_and_checked("odometry_conditioning", "odometry_fc1", |rc, on| rc.odometry_conditioning = on, |m| {
         m.config().odometry_conditioning
     });
+}
+
+#[test]
+fn odometry_leg_adds_the_leg_feature_and_is_checked_on_resume() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let data = tmp.path().join("data");
+    common::make_dataset(&data, 3, 5);
+
+    // The leg distance is an odometry feature: alone it is refused by name.
+    let mut bad = common::tiny_run(&data, &tmp.path().join("bad"), 4);
+    bad.odometry_leg = true;
+    let err = pipeline::run(&bad, &Device::Cpu).expect_err("--odometry-leg without --odometry-conditioning");
+    assert!(err.to_string().contains("odometry_leg"), "{err}");
+    assert!(!bad.work_dir.exists(), "nothing is built for a refused run");
+
+    let odometry = |rc: &mut RunConfig| rc.odometry_conditioning = true;
+    let (off, on, rc) = first_update_between(tmp.path(), &data, odometry, |rc| rc.odometry_leg = true);
+    assert_ne!(off.loss_action, on.loss_action, "the leg distance must change what conditions the action expert");
+    let cfg = refused_with_other_setting_then_finished(&rc, |o| o.odometry_leg = false, "--odometry-leg");
+    assert_eq!((cfg["odometry_conditioning"].clone(), cfg["odometry_leg"].clone()), (serde_json::json!(true), serde_json::json!(true)));
+    let model = WorldFly::load(&rc.out, &Device::Cpu).expect("WorldFly::load");
+    let dual = model.config().dual_branch();
+    assert!(dual.odometry_leg, "the server's loader reads odometry_leg");
+    let tensors = candle_core::safetensors::load(rc.out.join("model.safetensors"), &Device::Cpu).expect("weights");
+    let fc1 = &tensors["transformer.action.time.odometry_fc1.weight"];
+    assert_eq!(fc1.dim(1).expect("dims"), 3 * dual.time_embed_dim, "three odometry features, one sinusoid block each");
 }
 
 /// A global adaLN conditioning switched on by `set(rc, true)` (config key and

@@ -30,7 +30,13 @@ use worldfly_proto::action::Primitive;
 use worldfly_proto::Odometry;
 
 /// Odometry of the bench requests (read only by models with odometry_conditioning).
-const BENCH_ODOMETRY: Odometry = Odometry { distance_m: 60.0, turned_deg: 90.0 };
+const BENCH_ODOMETRY: Odometry = Odometry { distance_m: 60.0, turned_deg: 90.0, leg_distance_m: Some(18.0) };
+
+/// [`BENCH_ODOMETRY`]'s features as the model reads them, repeated `[b, F]`.
+fn bench_odometry(cfg: &WorldFlyConfig, b: usize, dev: &Device) -> candle_core::Result<Tensor> {
+    let features = BENCH_ODOMETRY.features(cfg.odometry_leg).expect("BENCH_ODOMETRY has every feature");
+    Tensor::new(features.as_slice(), dev)?.unsqueeze(0)?.repeat((b, 1))
+}
 
 #[derive(Parser)]
 #[command(about = "WorldFly model presets: parameter counts and CPU benchmarks")]
@@ -255,7 +261,7 @@ fn bench(preset: &str, variant: &str, iters: usize, batch: usize) -> Result<()> 
         let mask = Tensor::ones((b, text.tokens), DType::F32, &dev)?;
         let tctx = tm.prepare_text(&hidden, &mask)?;
         let hist = Tensor::stack(&history.iter().map(|z| z.0.clone()).collect::<Vec<_>>(), 0)?.unsqueeze(0)?.repeat((b, 1, 1, 1, 1))?;
-        let odometry = Tensor::new(&[BENCH_ODOMETRY.features()], &dev)?.repeat((b, 1))?;
+        let odometry = bench_odometry(&cfg, b, &dev)?;
         let hctx = tm.prepare_observation(&hist, Some(&odometry))?;
         let mut rng = ChaCha8Rng::seed_from_u64(0);
         let fut = seeded_normal(&mut rng, &[b, cfg.chunk_length, cfg.latent_channels, cfg.latent_height, cfg.latent_width], &dev)?;
@@ -321,7 +327,7 @@ fn bench(preset: &str, variant: &str, iters: usize, batch: usize) -> Result<()> 
         history: seeded_normal(&mut rng, &[batch, cfg.history_length, c, lh, lw], &dev)?,
         future: cfg.variant.has_world_branch().then(|| seeded_normal(&mut rng, &[batch, cfg.chunk_length, c, lh, lw], &dev)).transpose()?,
         actions: ActionNormalizer::from_table().targets_tensor(&vec![vec![Primitive::Forward3m; cfg.chunk_length]; batch], &dev)?,
-        odometry: Some(Tensor::new(&[BENCH_ODOMETRY.features()], &dev)?.repeat((batch, 1))?),
+        odometry: Some(bench_odometry(&cfg, batch, &dev)?),
     };
     let t = time_it(iters.min(3), || {
         let e = t5.forward(&ids, &mask)?;

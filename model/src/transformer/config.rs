@@ -109,6 +109,11 @@ pub struct DualBranchConfig {
     /// adaLN conditioning of both branches, the way tau enters: the progress
     /// along the instruction that three frames cannot show. Off in the paper.
     pub odometry_conditioning: bool,
+    /// With `odometry_conditioning`, read the distance flown along the
+    /// current straight leg too (`Odometry::leg_distance_m`): the
+    /// instructions give each leg's length, which the distance since the
+    /// start only shows summed over the legs before. Off in the paper.
+    pub odometry_leg: bool,
 }
 
 impl DualBranchConfig {
@@ -121,6 +126,12 @@ impl DualBranchConfig {
     /// `history_conditioning`.
     pub fn flat_history_len(&self) -> usize {
         self.history_length * self.latent_channels * self.latent_height * self.latent_width
+    }
+
+    /// Odometry values per sample (`worldfly_proto::odometry_feature_count`),
+    /// the input of `odometry_conditioning`.
+    pub fn odometry_features(&self) -> usize {
+        worldfly_proto::odometry_feature_count(self.odometry_leg)
     }
 
     /// Frames in the world branch (history + future).

@@ -27,7 +27,7 @@
 //!   (distance flown, yaw turned since the episode started) enters the same
 //!   sum through its own sinusoid + MLP, the way tau does: the progress
 //!   along the instruction ("about 175 metres") that three frames cannot
-//!   show.
+//!   show; `odometry_leg` adds the distance flown since the last turn.
 //! * **Layers**: `num_layers` layers; layer i (1-based) with i % N == 0 is a
 //!   Dual-Branch Coupling Block (see [`blocks`]), the others are Instruction
 //!   Attention Blocks. The `no-coupling` variant builds the coupling layers
@@ -48,7 +48,6 @@ use candle_nn::VarBuilder;
 
 use attention::{linear, table, KeyValues, Linear, PlainNorm};
 use blocks::{modulate, BranchBlock};
-use worldfly_proto::ODOMETRY_FEATURES;
 pub use config::{DualBranchConfig, Variant};
 
 /// Sinusoidal embedding of tau in [0, 1] (scaled by 1000 like DiT's integer
@@ -62,8 +61,8 @@ pub fn timestep_embedding(tau: &Tensor, dim: usize) -> Result<Tensor> {
     Tensor::cat(&[args.cos()?, args.sin()?], D::Minus1)
 }
 
-/// Sinusoids of the odometry features `[B, ODOMETRY_FEATURES]` (metres,
-/// degrees) -> `[B, ODOMETRY_FEATURES * dim]`, each feature embedded like
+/// Sinusoids of the odometry features `[B, F]` (metres, degrees) ->
+/// `[B, F * dim]`, each feature embedded like
 /// tau but unscaled: periods from 2 pi metres (degrees) to ~63 km, so a few
 /// metres and a whole street both show.
 pub fn odometry_embedding(odometry: &Tensor, dim: usize) -> Result<Tensor> {
@@ -147,7 +146,7 @@ impl TimeEmbedding {
             history_pool: optional(cfg.history_conditioning, cfg.flat_history_len(), "history_pool")?,
             odometry: if cfg.odometry_conditioning {
                 Some((
-                    linear(ODOMETRY_FEATURES * cfg.time_embed_dim, width, true, vb.pp("odometry_fc1"))?,
+                    linear(cfg.odometry_features() * cfg.time_embed_dim, width, true, vb.pp("odometry_fc1"))?,
                     linear(width, width, true, vb.pp("odometry_fc2"))?,
                 ))
             } else {
@@ -252,7 +251,8 @@ impl TextContext {
 
 /// The clean history, embedded once per request: `[B, L_h * T, D]` per
 /// branch, flattened (`[B, L_h C h w]`) for `history_conditioning`, and the
-/// odometry features (`[B, ODOMETRY_FEATURES]`) for `odometry_conditioning`.
+/// odometry features (`[B, DualBranchConfig::odometry_features]`) for
+/// `odometry_conditioning`.
 #[derive(Debug, Clone)]
 pub struct HistoryContext {
     world: Option<Tensor>,
@@ -372,7 +372,7 @@ impl DualBranchTransformer {
     }
 
     /// [`Self::prepare_history`] with the odometry features `[B,
-    /// ODOMETRY_FEATURES]` that `odometry_conditioning` reads (ignored by a
+    /// DualBranchConfig::odometry_features]` that `odometry_conditioning` reads (ignored by a
     /// model without it; its absence is an error in [`Self::forward`] of a
     /// model with it).
     pub fn prepare_observation(&self, history: &Tensor, odometry: Option<&Tensor>) -> Result<HistoryContext> {
@@ -389,7 +389,7 @@ impl DualBranchTransformer {
         let action = self.action.history_embed.forward(&patches)?.broadcast_add(&pos)?;
         let odometry = match odometry {
             Some(o) if cfg.odometry_conditioning => {
-                let want = [history.dim(0)?, ODOMETRY_FEATURES];
+                let want = [history.dim(0)?, cfg.odometry_features()];
                 if o.dims() != want {
                     candle_core::bail!("odometry features {:?}, expected {want:?}", o.dims());
                 }
@@ -509,7 +509,7 @@ impl DualBranchConfig {
         let l = Self::linear_params;
         (if self.pooled_text { l(self.text_dim, width) } else { 0 })
             + (if self.history_conditioning { l(self.flat_history_len(), width) } else { 0 })
-            + (if self.odometry_conditioning { l(ODOMETRY_FEATURES * self.time_embed_dim, width) + l(width, width) } else { 0 })
+            + (if self.odometry_conditioning { l(self.odometry_features() * self.time_embed_dim, width) + l(width, width) } else { 0 })
     }
 
     /// Parameters of the world-model branch (stem, head and its half of every layer).

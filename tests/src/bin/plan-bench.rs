@@ -77,7 +77,7 @@ async fn bench() -> Result<(), Box<dyn std::error::Error>> {
                         episode_id: format!("bench-{k}"),
                         step: step as u32,
                         // 3 m per step, as a straight flight would report it.
-                        odometry: Some(worldfly_proto::v1::Odometry { distance_m: 3.0 * step as f32, turned_deg: 0.0 }),
+                        odometry: Some(worldfly_proto::v1::Odometry { distance_m: 3.0 * step as f32, turned_deg: 0.0, leg_distance_m: Some(3.0 * step as f32) }),
                     };
                     let t = Instant::now();
                     let resp = c.plan(request).await?.into_inner();

@@ -51,6 +51,7 @@ pub fn tiny_run(data: &Path, root: &Path, steps: u64) -> RunConfig {
         pooled_text: false,
         history_conditioning: false,
         odometry_conditioning: false,
+        odometry_leg: false,
         init_from: None,
         halt_after_step: None,
         progress: false,
