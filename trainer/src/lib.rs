@@ -13,7 +13,8 @@
 //! * [`settings_diff`]: which settings differ between two records, with both values.
 //! * [`synthetic`]: a synthetic dataset in the datagen layout (tests, benchmarks).
 //! * [`pipeline`]: the stages, the training loop, the model directory.
-//! * [`progress`]: a stage's progress bar, or plain lines with `--no-progress`.
+//! * [`progress`]: a stage's progress bar on a terminal, or plain lines with
+//!   `--no-progress` or when stderr is not a terminal (a log file).
 //! * [`validation`]: the validation report (`validation.json`).
 
 pub mod atomic;

@@ -577,7 +577,6 @@ pub fn run(rc: &RunConfig, device: &Device) -> Result<RunSummary> {
     Ok(out)
 }
 
-
 fn split_holdout(p: &Prepared, fraction: f64, seed: u64) -> (Vec<SampleRef>, Vec<SampleRef>) {
     use rand::seq::SliceRandom;
     let n = p.ds.episodes.len();
