@@ -730,14 +730,12 @@ fn train_policy(
             expect("lambda_action", state.lambda_action == cfg.lambda_action, format!("--lambda-action {}", state.lambda_action))?;
             expect("tau_sampling", state.tau_sampling == cfg.tau_sampling, format!("tau sampling {:?}", state.tau_sampling))?;
             expect("action_prediction", state.action_prediction == cfg.action_prediction, format!("--action-prediction {}", state.action_prediction))?;
-            let pooled_flag = if state.pooled_text { "--pooled-text" } else { "no --pooled-text" };
-            expect("pooled_text", state.pooled_text == cfg.pooled_text, pooled_flag.into())?;
-            let history_flag = if state.history_conditioning { "--history-conditioning" } else { "no --history-conditioning" };
-            expect("history_conditioning", state.history_conditioning == cfg.history_conditioning, history_flag.into())?;
-            let odometry_flag = if state.odometry_conditioning { "--odometry-conditioning" } else { "no --odometry-conditioning" };
-            expect("odometry_conditioning", state.odometry_conditioning == cfg.odometry_conditioning, odometry_flag.into())?;
-            let leg_flag = if state.odometry_leg { "--odometry-leg" } else { "no --odometry-leg" };
-            expect("odometry_leg", state.odometry_leg == cfg.odometry_leg, leg_flag.into())?;
+            // A switch the checkpoint was made with, as its flag or "no FLAG".
+            let switch = |on: bool, flag: &str| if on { flag.to_string() } else { format!("no {flag}") };
+            expect("pooled_text", state.pooled_text == cfg.pooled_text, switch(state.pooled_text, "--pooled-text"))?;
+            expect("history_conditioning", state.history_conditioning == cfg.history_conditioning, switch(state.history_conditioning, "--history-conditioning"))?;
+            expect("odometry_conditioning", state.odometry_conditioning == cfg.odometry_conditioning, switch(state.odometry_conditioning, "--odometry-conditioning"))?;
+            expect("odometry_leg", state.odometry_leg == cfg.odometry_leg, switch(state.odometry_leg, "--odometry-leg"))?;
             let init_detail = state.init_from_sha256.as_deref().map_or("fresh weights (no --init-from)".into(), |s| format!("--init-from weights of sha256 {s}"));
             expect("init_from", state.init_from_sha256 == init_sha, init_detail)?;
             load_into_varmap(&policy.varmap, &dir.join("model.safetensors"), device)?;

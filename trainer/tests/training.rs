@@ -186,11 +186,7 @@ fn lambda_action_weights_the_loss_and_is_checked_on_resume() {
     common::make_dataset(&data, 3, 5);
 
     // A bad weight is refused, naming the field, before any stage runs.
-    let mut bad = common::tiny_run(&data, &tmp.path().join("bad"), 4);
-    bad.lambda_action = Some(-1.0);
-    let err = pipeline::run(&bad, &Device::Cpu).expect_err("a negative lambda must be refused");
-    assert!(err.to_string().contains("lambda_action"), "{err}");
-    assert!(!bad.work_dir.exists(), "nothing is built for a refused run");
+    refused_before_any_stage(tmp.path(), &data, |bad| bad.lambda_action = Some(-1.0), "lambda_action");
 
     let mut rc = common::tiny_run(&data, tmp.path(), 8);
     rc.vae_steps = 2;
@@ -209,6 +205,16 @@ fn lambda_action_weights_the_loss_and_is_checked_on_resume() {
     assert_eq!(cfg["lambda_action"], 3.0);
 }
 
+/// A run with `bad` applied is refused, its error naming `field`, before
+/// any stage builds anything.
+fn refused_before_any_stage(tmp: &Path, data: &Path, bad: impl Fn(&mut RunConfig), field: &str) {
+    let mut rc = common::tiny_run(data, &tmp.join("bad"), 4);
+    bad(&mut rc);
+    let err = pipeline::run(&rc, &Device::Cpu).expect_err("the setting must be refused");
+    assert!(err.to_string().contains(field), "{err}");
+    assert!(!rc.work_dir.exists(), "nothing is built for a refused run");
+}
+
 /// The tiny run's first update with the defaults, and the same run (same
 /// stages, seed and batches) with `change` applied, halted after 6 of 8
 /// steps: the first log lines of both, and the changed run's config.
@@ -216,7 +222,7 @@ fn first_update_with_and_without(tmp: &Path, data: &Path, change: impl Fn(&mut R
     first_update_between(tmp, data, |_| {}, change)
 }
 
-/// [`first_update_with_and_without`] from a base run with `base` applied
+/// [`first_update_with_and_without`] from a base run with `base_change` applied
 /// (to both runs) instead of the defaults.
 fn first_update_between(tmp: &Path, data: &Path, base_change: impl Fn(&mut RunConfig), change: impl Fn(&mut RunConfig)) -> (LogEntry, LogEntry, RunConfig) {
     let mut base = common::tiny_run(data, &tmp.join("default"), 8);
@@ -261,11 +267,7 @@ fn tau_beta_changes_the_noise_draw_and_is_checked_on_resume() {
     common::make_dataset(&data, 3, 5);
 
     // A bad shape is refused, naming the field, before any stage runs.
-    let mut bad = common::tiny_run(&data, &tmp.path().join("bad"), 4);
-    bad.tau_beta = Some(0.0);
-    let err = pipeline::run(&bad, &Device::Cpu).expect_err("Beta(0, 1) must be refused");
-    assert!(err.to_string().contains("tau_sampling"), "{err}");
-    assert!(!bad.work_dir.exists(), "nothing is built for a refused run");
+    refused_before_any_stage(tmp.path(), &data, |bad| bad.tau_beta = Some(0.0), "tau_sampling");
 
     // The same seed, uniform and Beta(3, 1): same weights and batches at
     // step 1, so a different loss can only come from the tau draw.
@@ -323,11 +325,7 @@ fn odometry_leg_adds_the_leg_feature_and_is_checked_on_resume() {
     common::make_dataset(&data, 3, 5);
 
     // The leg distance is an odometry feature: alone it is refused by name.
-    let mut bad = common::tiny_run(&data, &tmp.path().join("bad"), 4);
-    bad.odometry_leg = true;
-    let err = pipeline::run(&bad, &Device::Cpu).expect_err("--odometry-leg without --odometry-conditioning");
-    assert!(err.to_string().contains("odometry_leg"), "{err}");
-    assert!(!bad.work_dir.exists(), "nothing is built for a refused run");
+    refused_before_any_stage(tmp.path(), &data, |bad| bad.odometry_leg = true, "odometry_leg");
 
     let odometry = |rc: &mut RunConfig| rc.odometry_conditioning = true;
     let (off, on, rc) = first_update_between(tmp.path(), &data, odometry, |rc| rc.odometry_leg = true);
