@@ -47,6 +47,12 @@ enum Command {
     /// Regenerate the report folder (maps, chart, report.md) of a finished run
     /// from its episodes.jsonl and summary.json.
     Report(ReportArgs),
+    /// Paired comparison of two finished runs on the same episodes: A - B of
+    /// NE, SR, OSR, SPL and collisions, each with its 95 % paired-bootstrap
+    /// interval and p-value (exact McNemar for the rates, sign-flip
+    /// permutation for the means). Tells a real difference from the noise of
+    /// 100 episodes.
+    Compare(CompareArgs),
     /// Takeover episodes for DAgger-style training: roll the served policy out
     /// on train episodes, fork the A* expert from the poses it visited, and
     /// export the result as a dataset (`trainer --extra-data DIR`).
@@ -251,6 +257,25 @@ struct ReportArgs {
 }
 
 #[derive(Args, Debug)]
+struct CompareArgs {
+    /// Run A's --out folder (episodes.jsonl and summary.json).
+    #[arg(value_name = "RUN_A")]
+    a: PathBuf,
+    /// Run B's --out folder, same split and episodes.
+    #[arg(value_name = "RUN_B")]
+    b: PathBuf,
+    /// Bootstrap and permutation resamples.
+    #[arg(long, default_value_t = crate::uncertainty::DEFAULT_RESAMPLES, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
+    resamples: usize,
+    /// Seed of the resampling (the same seed gives the same intervals and p-values).
+    #[arg(long, default_value_t = crate::uncertainty::DEFAULT_SEED)]
+    seed: u64,
+    /// Print the comparison as JSON instead of a table.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Args, Debug)]
 struct TakeoverArgs {
     /// Output dataset (DIR/train.json, DIR/images/); the policy's rollouts are
     /// recorded in DIR/rollouts/ and resumed from there.
@@ -334,6 +359,7 @@ where
         Some(Command::Stats(a)) => stats(a),
         Some(Command::Bench(a)) => bench(a),
         Some(Command::Report(a)) => report(a),
+        Some(Command::Compare(a)) => compare(a),
         Some(Command::Takeover(a)) => takeover(a),
         Some(Command::Perturb(a)) => perturb(a),
     }
@@ -489,6 +515,19 @@ fn report(args: ReportArgs) -> Result<()> {
     let maps: Vec<&crate::city::CityMap> = bench.contexts.iter().map(|c| &c.map).collect();
     let md = crate::report::write_run_report(&args.run, &episodes, &maps)?;
     println!("report: {}", md.display());
+    Ok(())
+}
+
+/// `sim-client compare RUN_A RUN_B`: the paired comparison of two finished runs.
+fn compare(args: CompareArgs) -> Result<()> {
+    use crate::compare::{Comparison, Run};
+    let (a, b) = (Run::load(&args.a)?, Run::load(&args.b)?);
+    let comparison = Comparison::of(&a, &b, args.resamples, args.seed)?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&comparison)?);
+    } else {
+        print!("{}", comparison.table());
+    }
     Ok(())
 }
 

@@ -53,3 +53,5 @@ pub mod voting;
 pub mod consensus;
 pub mod takeover;
 pub mod perturb;
+pub mod uncertainty;
+pub mod compare;

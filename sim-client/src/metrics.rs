@@ -22,6 +22,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::imagination::QualityMean;
+use crate::uncertainty::RunIntervals;
 
 /// Success radius of the WorldFly paper (OpenFly and AerialVLN use 20 m).
 pub const DEFAULT_SUCCESS_RADIUS: f64 = 12.0;
@@ -377,6 +378,10 @@ pub struct Summary {
     /// The served model, for `server:` policies.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub model: Option<ModelInfo>,
+    /// 95 % intervals of NE / SR / OSR / SPL ([`crate::uncertainty`]);
+    /// absent for zero episodes and in summaries written before 22 Dec.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub intervals: Option<RunIntervals>,
 }
 
 impl Summary {
@@ -427,6 +432,7 @@ impl Summary {
                 })
             },
             model: None,
+            intervals: RunIntervals::of(records),
         }
     }
 
@@ -448,6 +454,9 @@ impl Summary {
             100.0 * self.collision_rate,
             self.mean_steps
         ));
+        if let Some(i) = &self.intervals {
+            s.push_str(&i.line());
+        }
         s.push_str(&format!(
             "ended by: stop {}, invalid_action {}, collision {}, max_steps {}\n",
             self.ended_by.stop, self.ended_by.invalid_action, self.ended_by.collision, self.ended_by.max_steps
@@ -620,6 +629,12 @@ mod tests {
         assert!((s.closer_rate - 0.5).abs() < 1e-12);
         assert!(s.table().contains("SR (%)"));
         assert!(s.table().contains("goal progress +15.0 m"), "{}", s.table());
+        // Every headline number comes with its 95 % interval, which holds it.
+        let i = s.intervals.as_ref().expect("intervals of a non-empty run");
+        assert_eq!(i.sr, crate::uncertainty::wilson_interval(2, 4));
+        assert!(i.sr.contains(s.sr) && i.osr.contains(s.osr) && i.spl.contains(s.spl) && i.ne.contains(s.ne), "{i:?}");
+        assert!(i.ne.lo >= 0.0 && i.ne.hi <= 30.0, "NE values are 0 or 30: {i:?}");
+        assert!(s.table().contains("95 % intervals: NE "), "{}", s.table());
     }
 
     #[test]
@@ -648,9 +663,12 @@ mod tests {
         let obj = v.as_object_mut().unwrap();
         obj.remove("goal_progress");
         obj.remove("closer_rate");
+        obj.remove("intervals");
         let old: Summary = serde_json::from_value(v).unwrap();
         assert_eq!(old.goal_progress, 0.0);
         assert_eq!(old.closer_rate, 0.0);
+        assert_eq!(old.intervals, None);
+        assert!(!old.table().contains("95 %"), "no interval line without intervals");
     }
 
     #[test]
@@ -692,6 +710,7 @@ mod tests {
         let s = Summary::from_records("hard", "random", 12.0, &[]);
         assert_eq!(s.episodes, 0);
         assert_eq!(s.sr, 0.0);
+        assert_eq!(s.intervals, None, "no interval from no episodes");
         assert!(serde_json::to_string(&s).is_ok());
     }
 }

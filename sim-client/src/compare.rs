@@ -1,0 +1,333 @@
+//! `sim-client compare A B`: are two finished runs on the same episodes
+//! really different?
+//!
+//! Two runs of the same split (two policies, two training seeds, one policy
+//! with and without `--consensus`) visit the same 100 episodes, so they are
+//! compared episode by episode ([`crate::uncertainty`] says why that
+//! matters): for each headline metric the difference A - B, its 95 % paired
+//! bootstrap interval and a p-value, from the exact McNemar test for the
+//! per-episode rates (SR, OSR, collisions) and from the paired sign-flip
+//! permutation test for the means (NE, SPL). The runs must match: same
+//! split, same success radius, the same episode ids, each once; anything
+//! else is refused with the field that differs.
+
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+
+use serde::Serialize;
+
+use crate::eval::{read_records, EvalError};
+use crate::metrics::{EndedBy, EpisodeRecord, Summary};
+use crate::uncertainty::{mcnemar_exact_p, paired_bootstrap_interval, sign_flip_p, Interval, LEVEL};
+
+/// Why two runs could not be compared.
+#[derive(Debug, thiserror::Error)]
+pub enum CompareError {
+    #[error("{path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("{path}: {source}")]
+    Parse { path: PathBuf, source: serde_json::Error },
+    #[error(transparent)]
+    Records(#[from] EvalError),
+    #[error("{path}: no episodes recorded (is it a finished run's --out folder?)")]
+    Empty { path: PathBuf },
+    #[error("{path}: episode {id} is recorded {count} times")]
+    Duplicate { path: PathBuf, id: String, count: usize },
+    #[error("the runs differ in {field}: {detail}")]
+    Mismatch { field: &'static str, detail: String },
+}
+
+/// One finished run: its folder, `summary.json` and `episodes.jsonl`.
+#[derive(Debug, Clone)]
+pub struct Run {
+    pub dir: PathBuf,
+    pub summary: Summary,
+    /// Sorted by episode id, each id once.
+    pub records: Vec<EpisodeRecord>,
+}
+
+impl Run {
+    /// Read a run folder written by `sim-client --out DIR`.
+    pub fn load(dir: &Path) -> Result<Self, CompareError> {
+        let path = dir.join("summary.json");
+        let text = std::fs::read_to_string(&path).map_err(|source| CompareError::Io { path: path.clone(), source })?;
+        let summary: Summary = serde_json::from_str(&text).map_err(|source| CompareError::Parse { path, source })?;
+        let path = dir.join("episodes.jsonl");
+        let mut records = read_records(&path)?;
+        if records.is_empty() {
+            return Err(CompareError::Empty { path });
+        }
+        records.sort_by(|a, b| a.id.cmp(&b.id));
+        if let Some(w) = records.windows(2).find(|w| w[0].id == w[1].id) {
+            let id = w[0].id.clone();
+            let count = records.iter().filter(|r| r.id == id).count();
+            return Err(CompareError::Duplicate { path, id, count });
+        }
+        Ok(Run { dir: dir.to_path_buf(), summary, records })
+    }
+
+    /// What the run evaluated: its policy, and the model's sampling settings.
+    fn label(&self) -> String {
+        let mut s = format!("{} ({})", self.dir.display(), self.summary.policy);
+        if let Some(n) = self.summary.model.as_ref().and_then(|m| m.consensus) {
+            s.push_str(&format!(", consensus {n}"));
+        }
+        s
+    }
+}
+
+/// How one metric differs between the runs.
+#[derive(Debug, Clone, Serialize)]
+pub struct MetricDifference {
+    /// `NE`, `SR`, ...
+    pub metric: &'static str,
+    /// `m` or `%` (rates and SPL in percent).
+    pub unit: &'static str,
+    pub a: f64,
+    pub b: f64,
+    /// `a - b`.
+    pub difference: f64,
+    /// 95 % paired bootstrap interval of `difference`.
+    pub interval: Interval,
+    pub p_value: f64,
+    /// The test behind `p_value`.
+    pub test: String,
+}
+
+impl MetricDifference {
+    /// Whether the difference is significant at the 5 % level.
+    pub fn significant(&self) -> bool {
+        self.p_value < 1.0 - LEVEL
+    }
+}
+
+/// The paired comparison of two runs.
+#[derive(Debug, Clone, Serialize)]
+pub struct Comparison {
+    pub split: String,
+    pub episodes: usize,
+    pub a: String,
+    pub b: String,
+    pub metrics: Vec<MetricDifference>,
+    pub resamples: usize,
+    pub seed: u64,
+}
+
+/// Episode ids of a run, for the mismatch message.
+fn ids(run: &Run) -> BTreeSet<&str> {
+    run.records.iter().map(|r| r.id.as_str()).collect()
+}
+
+/// Up to five ids and how many more.
+fn some_of<'a>(ids: impl Iterator<Item = &'a str>) -> String {
+    let all: Vec<&str> = ids.collect();
+    let shown = all.iter().take(5).copied().collect::<Vec<_>>().join(", ");
+    match all.len() {
+        n if n > 5 => format!("{shown} and {} more", n - 5),
+        _ => shown,
+    }
+}
+
+fn check_comparable(a: &Run, b: &Run) -> Result<(), CompareError> {
+    if a.summary.split != b.summary.split {
+        return Err(CompareError::Mismatch { field: "split", detail: format!("A is {}, B is {}", a.summary.split, b.summary.split) });
+    }
+    if a.summary.success_radius != b.summary.success_radius {
+        return Err(CompareError::Mismatch {
+            field: "success_radius",
+            detail: format!("A used {} m, B {} m", a.summary.success_radius, b.summary.success_radius),
+        });
+    }
+    let (ia, ib) = (ids(a), ids(b));
+    if ia != ib {
+        let only_a: Vec<&str> = ia.difference(&ib).copied().collect();
+        let only_b: Vec<&str> = ib.difference(&ia).copied().collect();
+        let mut parts = Vec::new();
+        if !only_a.is_empty() {
+            parts.push(format!("{} only in A ({})", only_a.len(), some_of(only_a.into_iter())));
+        }
+        if !only_b.is_empty() {
+            parts.push(format!("{} only in B ({})", only_b.len(), some_of(only_b.into_iter())));
+        }
+        return Err(CompareError::Mismatch {
+            field: "episodes",
+            detail: format!("{} (a run with another --seed or --episodes, or one not finished)", parts.join("; ")),
+        });
+    }
+    Ok(())
+}
+
+impl Comparison {
+    /// Compare `a` with `b`, resampling `resamples` times from `seed`.
+    pub fn of(a: &Run, b: &Run, resamples: usize, seed: u64) -> Result<Self, CompareError> {
+        check_comparable(a, b)?;
+        let n = a.records.len();
+        let pairs: Vec<(&EpisodeRecord, &EpisodeRecord)> = a.records.iter().zip(&b.records).collect();
+        let column = |f: &dyn Fn(&EpisodeRecord) -> f64| -> (Vec<f64>, Vec<f64>) { pairs.iter().map(|(x, y)| (f(x), f(y))).unzip() };
+        let interval = |xa: &[f64], xb: &[f64]| paired_bootstrap_interval(xa, xb, resamples, seed).unwrap_or(Interval { lo: 0.0, hi: 0.0 });
+        let mean = |v: &[f64]| v.iter().sum::<f64>() / n as f64;
+
+        // A rate: per-episode 0 / 1, the exact McNemar test on the discordant episodes.
+        let rate = |metric: &'static str, f: fn(&EpisodeRecord) -> bool| {
+            let (xa, xb) = column(&|r| 100.0 * f64::from(u8::from(f(r))));
+            let only_a = pairs.iter().filter(|(x, y)| f(x) && !f(y)).count();
+            let only_b = pairs.iter().filter(|(x, y)| !f(x) && f(y)).count();
+            MetricDifference {
+                metric,
+                unit: "%",
+                a: mean(&xa),
+                b: mean(&xb),
+                difference: mean(&xa) - mean(&xb),
+                interval: interval(&xa, &xb),
+                p_value: mcnemar_exact_p(only_a, only_b),
+                test: format!("exact McNemar, A alone {only_a}, B alone {only_b}"),
+            }
+        };
+        // A mean: the paired sign-flip permutation test.
+        let average = |metric: &'static str, unit: &'static str, f: fn(&EpisodeRecord) -> f64| {
+            let (xa, xb) = column(&f);
+            let differences: Vec<f64> = xa.iter().zip(&xb).map(|(x, y)| x - y).collect();
+            MetricDifference {
+                metric,
+                unit,
+                a: mean(&xa),
+                b: mean(&xb),
+                difference: mean(&differences),
+                interval: interval(&xa, &xb),
+                p_value: sign_flip_p(&differences, resamples, seed),
+                test: "paired sign-flip permutation".to_string(),
+            }
+        };
+        Ok(Comparison {
+            split: a.summary.split.clone(),
+            episodes: n,
+            a: a.label(),
+            b: b.label(),
+            metrics: vec![
+                average("NE", "m", |r| r.ne),
+                rate("SR", |r| r.success),
+                rate("OSR", |r| r.oracle_success),
+                average("SPL", "%", |r| 100.0 * r.spl),
+                rate("collisions", |r| r.ended_by == EndedBy::Collision),
+            ],
+            resamples,
+            seed,
+        })
+    }
+
+    /// The comparison as a table, one row per metric, then the reading.
+    pub fn table(&self) -> String {
+        let mut s = format!("paired comparison on {}, {} common episodes\n  A: {}\n  B: {}\n", self.split, self.episodes, self.a, self.b);
+        s.push_str(&format!("{:<14} {:>8} {:>8} {:>8}   {:<20} {:>7}  test\n", "metric", "A", "B", "A - B", "95 % interval", "p"));
+        for m in &self.metrics {
+            let name = format!("{} ({})", m.metric, m.unit);
+            let interval = format!("[{:+.1}, {:+.1}]", m.interval.lo, m.interval.hi);
+            s.push_str(&format!(
+                "{:<14} {:>8.1} {:>8.1} {:>+8.1}   {:<20} {:>7.3}{} {}\n",
+                name,
+                m.a,
+                m.b,
+                m.difference,
+                interval,
+                m.p_value,
+                if m.significant() { "*" } else { " " },
+                m.test
+            ));
+        }
+        let significant: Vec<&str> = self.metrics.iter().filter(|m| m.significant()).map(|m| m.metric).collect();
+        s.push_str(&format!(
+            "intervals: paired bootstrap over episodes, {} resamples, seed {}; * p < 0.05\n",
+            self.resamples, self.seed
+        ));
+        s.push_str(&match significant.as_slice() {
+            [] => "no difference is significant at the 5 % level\n".to_string(),
+            some => format!("significant at the 5 % level: {}\n", some.join(", ")),
+        });
+        s
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::metrics::EpisodeRecord;
+
+    const GOAL: [f64; 3] = [0.0, 0.0, 10.0];
+
+    /// An episode that ends `ne` metres from the goal after flying 30 m.
+    fn record(id: &str, ne: f64, ended_by: EndedBy) -> EpisodeRecord {
+        let start = [0.0, -30.0 - ne, 10.0];
+        let end = [0.0, -ne, 10.0];
+        EpisodeRecord::score(id, vec![start, end], GOAL, 30.0 + ne.min(5.0), ended_by, 2, 12.0)
+    }
+
+    fn run(dir: &Path, records: &[EpisodeRecord], split: &str) -> Run {
+        let summary = Summary::from_records(split, "test", 12.0, records);
+        let mut records = records.to_vec();
+        records.sort_by(|a, b| a.id.cmp(&b.id));
+        Run { dir: dir.to_path_buf(), summary, records }
+    }
+
+    #[test]
+    fn a_clear_difference_is_significant_and_a_small_one_is_not() {
+        // A succeeds on 30 of 40 episodes, B on 10; B's NE is 40 m larger on its failures.
+        let a: Vec<EpisodeRecord> = (0..40).map(|i| record(&format!("e{i:02}"), if i < 30 { 5.0 } else { 50.0 }, EndedBy::Stop)).collect();
+        let b: Vec<EpisodeRecord> = (0..40).map(|i| record(&format!("e{i:02}"), if i < 10 { 5.0 } else { 90.0 }, EndedBy::Stop)).collect();
+        let c = Comparison::of(&run(Path::new("a"), &a, "easy"), &run(Path::new("b"), &b, "easy"), 2000, 0).unwrap();
+        let sr = &c.metrics[1];
+        assert_eq!((sr.metric, sr.a, sr.b), ("SR", 75.0, 25.0));
+        assert!((sr.difference - 50.0).abs() < 1e-9);
+        assert_eq!(sr.p_value, mcnemar_exact_p(20, 0));
+        assert!(sr.significant() && sr.interval.lo > 25.0, "{sr:?}");
+        let ne = &c.metrics[0];
+        assert!(ne.difference < -50.0 && ne.significant() && ne.interval.hi < 0.0, "{ne:?}");
+        assert!(c.table().contains("significant at the 5 % level: NE, SR, OSR, SPL"), "{}", c.table());
+
+        // One episode apart: McNemar p = 1, the SR interval straddles 0.
+        let mut b2 = a.clone();
+        b2[0] = record("e00", 50.0, EndedBy::Collision);
+        let c = Comparison::of(&run(Path::new("a"), &a, "easy"), &run(Path::new("b2"), &b2, "easy"), 2000, 0).unwrap();
+        let sr = &c.metrics[1];
+        assert!((sr.difference - 2.5).abs() < 1e-9 && !sr.significant() && sr.interval.contains(0.0), "{sr:?}");
+        assert_eq!(c.metrics[4].metric, "collisions");
+        assert!((c.metrics[4].difference + 2.5).abs() < 1e-9);
+        assert!(c.table().contains("no difference is significant"), "{}", c.table());
+    }
+
+    #[test]
+    fn runs_that_do_not_match_are_refused_by_field() {
+        let a: Vec<EpisodeRecord> = (0..6).map(|i| record(&format!("e{i}"), 5.0, EndedBy::Stop)).collect();
+        let ra = run(Path::new("a"), &a, "easy");
+        let err = Comparison::of(&ra, &run(Path::new("h"), &a, "hard"), 100, 0).unwrap_err();
+        assert!(err.to_string().contains("split: A is easy, B is hard"), "{err}");
+        let mut wide = run(Path::new("w"), &a, "easy");
+        wide.summary.success_radius = 20.0;
+        assert!(Comparison::of(&ra, &wide, 100, 0).unwrap_err().to_string().contains("success_radius"));
+        let fewer = run(Path::new("f"), &a[..4], "easy");
+        let err = Comparison::of(&ra, &fewer, 100, 0).unwrap_err();
+        assert!(err.to_string().contains("episodes: 2 only in A (e4, e5)"), "{err}");
+    }
+
+    #[test]
+    fn a_run_folder_is_read_and_checked() {
+        let dir = tempfile::tempdir().unwrap();
+        let err = Run::load(dir.path()).unwrap_err();
+        assert!(err.to_string().contains("summary.json"), "{err}");
+        let records: Vec<EpisodeRecord> = (0..3).map(|i| record(&format!("e{i}"), 5.0, EndedBy::Stop)).collect();
+        let summary = Summary::from_records("easy", "test", 12.0, &records);
+        std::fs::write(dir.path().join("summary.json"), serde_json::to_string(&summary).unwrap()).unwrap();
+        assert!(matches!(Run::load(dir.path()), Err(CompareError::Empty { .. })));
+        let mut lines: Vec<String> = records.iter().map(|r| serde_json::to_string(r).unwrap()).collect();
+        lines.push(lines[1].clone());
+        std::fs::write(dir.path().join("episodes.jsonl"), lines.join("\n") + "\n").unwrap();
+        let err = Run::load(dir.path()).unwrap_err();
+        assert!(err.to_string().contains("episode e1 is recorded 2 times"), "{err}");
+        lines.pop();
+        std::fs::write(dir.path().join("episodes.jsonl"), lines.join("\n") + "\n").unwrap();
+        let run = Run::load(dir.path()).unwrap();
+        assert_eq!(run.records.len(), 3);
+        // A run compared with itself differs in nothing.
+        let c = Comparison::of(&run, &run, 500, 0).unwrap();
+        assert!(c.metrics.iter().all(|m| m.difference == 0.0 && m.p_value == 1.0), "{c:?}");
+    }
+}
