@@ -258,12 +258,14 @@ struct ReportArgs {
 
 #[derive(Args, Debug)]
 struct CompareArgs {
-    /// Run A's --out folder (episodes.jsonl and summary.json).
-    #[arg(value_name = "RUN_A")]
-    a: PathBuf,
-    /// Run B's --out folder, same split and episodes.
-    #[arg(value_name = "RUN_B")]
-    b: PathBuf,
+    /// Run A's --out folder (episodes.jsonl and summary.json); several
+    /// folders of one policy on different splits, comma-separated
+    /// (`runs/a-easy,runs/a-hard`), are pooled into one side.
+    #[arg(value_name = "RUN_A", value_delimiter = ',', num_args = 1, required = true)]
+    a: Vec<PathBuf>,
+    /// Run B's folder(s), on the same splits and episodes as A.
+    #[arg(value_name = "RUN_B", value_delimiter = ',', num_args = 1, required = true)]
+    b: Vec<PathBuf>,
     /// Bootstrap and permutation resamples.
     #[arg(long, default_value_t = crate::uncertainty::DEFAULT_RESAMPLES, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
     resamples: usize,
@@ -521,7 +523,7 @@ fn report(args: ReportArgs) -> Result<()> {
 /// `sim-client compare RUN_A RUN_B`: the paired comparison of two finished runs.
 fn compare(args: CompareArgs) -> Result<()> {
     use crate::compare::{Comparison, Run};
-    let (a, b) = (Run::load(&args.a)?, Run::load(&args.b)?);
+    let (a, b) = (Run::load_all(&args.a)?, Run::load_all(&args.b)?);
     let comparison = Comparison::of(&a, &b, args.resamples, args.seed)?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&comparison)?);

@@ -37,12 +37,14 @@ pub enum CompareError {
     Mismatch { field: &'static str, detail: String },
 }
 
-/// One finished run: its folder, `summary.json` and `episodes.jsonl`.
+/// One side of a comparison: one finished run, or several runs of
+/// different splits pooled (TEST-EASY and TEST-HARD together are 200
+/// episodes, twice the evidence of either).
 #[derive(Debug, Clone)]
 pub struct Run {
-    pub dir: PathBuf,
-    pub summary: Summary,
-    /// Sorted by episode id, each id once.
+    /// Each run folder and its `summary.json`, sorted by split.
+    pub parts: Vec<(PathBuf, Summary)>,
+    /// All parts' episodes, sorted by episode id, each id once.
     pub records: Vec<EpisodeRecord>,
 }
 
@@ -53,23 +55,65 @@ impl Run {
         let text = std::fs::read_to_string(&path).map_err(|source| CompareError::Io { path: path.clone(), source })?;
         let summary: Summary = serde_json::from_str(&text).map_err(|source| CompareError::Parse { path, source })?;
         let path = dir.join("episodes.jsonl");
-        let mut records = read_records(&path)?;
+        let records = read_records(&path)?;
         if records.is_empty() {
             return Err(CompareError::Empty { path });
         }
+        Self::from_parts(vec![(dir.to_path_buf(), summary)], records, &path)
+    }
+
+    /// Pool run folders of different splits of one policy into one side.
+    pub fn load_all(dirs: &[PathBuf]) -> Result<Self, CompareError> {
+        let mut parts = Vec::new();
+        let mut records = Vec::new();
+        for dir in dirs {
+            let mut run = Self::load(dir)?;
+            parts.append(&mut run.parts);
+            records.append(&mut run.records);
+        }
+        parts.sort_by(|a, b| a.1.split.cmp(&b.1.split));
+        for w in parts.windows(2) {
+            let ((da, a), (db, b)) = (&w[0], &w[1]);
+            let detail = |what: &str| format!("{} and {} {what} (pool one policy's runs of different splits)", da.display(), db.display());
+            if a.split == b.split {
+                return Err(CompareError::Mismatch { field: "split", detail: detail(&format!("are both {}", a.split)) });
+            }
+            if a.success_radius != b.success_radius {
+                return Err(CompareError::Mismatch { field: "success_radius", detail: detail("use different radii") });
+            }
+            if a.policy != b.policy || a.model != b.model {
+                return Err(CompareError::Mismatch { field: "policy", detail: detail("evaluated different policies or sampling settings") });
+            }
+        }
+        let path = dirs.first().cloned().unwrap_or_default();
+        Self::from_parts(parts, records, &path)
+    }
+
+    fn from_parts(parts: Vec<(PathBuf, Summary)>, mut records: Vec<EpisodeRecord>, path: &Path) -> Result<Self, CompareError> {
         records.sort_by(|a, b| a.id.cmp(&b.id));
         if let Some(w) = records.windows(2).find(|w| w[0].id == w[1].id) {
             let id = w[0].id.clone();
             let count = records.iter().filter(|r| r.id == id).count();
-            return Err(CompareError::Duplicate { path, id, count });
+            return Err(CompareError::Duplicate { path: path.to_path_buf(), id, count });
         }
-        Ok(Run { dir: dir.to_path_buf(), summary, records })
+        Ok(Run { parts, records })
     }
 
-    /// What the run evaluated: its policy, and the model's sampling settings.
+    /// The split, or the pooled splits joined by `+`.
+    pub fn split(&self) -> String {
+        self.parts.iter().map(|(_, s)| s.split.as_str()).collect::<Vec<_>>().join("+")
+    }
+
+    fn success_radius(&self) -> f64 {
+        self.parts[0].1.success_radius
+    }
+
+    /// What the run evaluated: its folders, policy and the model's sampling settings.
     fn label(&self) -> String {
-        let mut s = format!("{} ({})", self.dir.display(), self.summary.policy);
-        if let Some(n) = self.summary.model.as_ref().and_then(|m| m.consensus) {
+        let dirs: Vec<String> = self.parts.iter().map(|(d, _)| d.display().to_string()).collect();
+        let summary = &self.parts[0].1;
+        let mut s = format!("{} ({})", dirs.join(" + "), summary.policy);
+        if let Some(n) = summary.model.as_ref().and_then(|m| m.consensus) {
             s.push_str(&format!(", consensus {n}"));
         }
         s
@@ -129,13 +173,13 @@ fn some_of<'a>(ids: impl Iterator<Item = &'a str>) -> String {
 }
 
 fn check_comparable(a: &Run, b: &Run) -> Result<(), CompareError> {
-    if a.summary.split != b.summary.split {
-        return Err(CompareError::Mismatch { field: "split", detail: format!("A is {}, B is {}", a.summary.split, b.summary.split) });
+    if a.split() != b.split() {
+        return Err(CompareError::Mismatch { field: "split", detail: format!("A is {}, B is {}", a.split(), b.split()) });
     }
-    if a.summary.success_radius != b.summary.success_radius {
+    if a.success_radius() != b.success_radius() {
         return Err(CompareError::Mismatch {
             field: "success_radius",
-            detail: format!("A used {} m, B {} m", a.summary.success_radius, b.summary.success_radius),
+            detail: format!("A used {} m, B {} m", a.success_radius(), b.success_radius()),
         });
     }
     let (ia, ib) = (ids(a), ids(b));
@@ -199,7 +243,7 @@ impl Comparison {
             }
         };
         Ok(Comparison {
-            split: a.summary.split.clone(),
+            split: a.split(),
             episodes: n,
             a: a.label(),
             b: b.label(),
@@ -265,7 +309,7 @@ mod tests {
         let summary = Summary::from_records(split, "test", 12.0, records);
         let mut records = records.to_vec();
         records.sort_by(|a, b| a.id.cmp(&b.id));
-        Run { dir: dir.to_path_buf(), summary, records }
+        Run { parts: vec![(dir.to_path_buf(), summary)], records }
     }
 
     #[test]
@@ -301,11 +345,44 @@ mod tests {
         let err = Comparison::of(&ra, &run(Path::new("h"), &a, "hard"), 100, 0).unwrap_err();
         assert!(err.to_string().contains("split: A is easy, B is hard"), "{err}");
         let mut wide = run(Path::new("w"), &a, "easy");
-        wide.summary.success_radius = 20.0;
+        wide.parts[0].1.success_radius = 20.0;
         assert!(Comparison::of(&ra, &wide, 100, 0).unwrap_err().to_string().contains("success_radius"));
         let fewer = run(Path::new("f"), &a[..4], "easy");
         let err = Comparison::of(&ra, &fewer, 100, 0).unwrap_err();
         assert!(err.to_string().contains("episodes: 2 only in A (e4, e5)"), "{err}");
+    }
+
+    #[test]
+    fn one_policys_splits_pool_into_one_side() {
+        let out = tempfile::tempdir().unwrap();
+        let write = |name: &str, split: &str, policy: &str, ne: f64| {
+            let records: Vec<EpisodeRecord> = (0..3).map(|i| record(&format!("{split}-{i}"), ne, EndedBy::Stop)).collect();
+            let dir = out.path().join(name);
+            std::fs::create_dir(&dir).unwrap();
+            let summary = Summary::from_records(split, policy, 12.0, &records);
+            std::fs::write(dir.join("summary.json"), serde_json::to_string(&summary).unwrap()).unwrap();
+            let lines: Vec<String> = records.iter().map(|r| serde_json::to_string(r).unwrap()).collect();
+            std::fs::write(dir.join("episodes.jsonl"), lines.join("\n") + "\n").unwrap();
+            dir
+        };
+        let (ae, ah) = (write("a-easy", "easy", "p", 5.0), write("a-hard", "hard", "p", 5.0));
+        let (be, bh) = (write("b-easy", "easy", "q", 50.0), write("b-hard", "hard", "q", 50.0));
+        // The order of the folders does not matter: parts are sorted by split.
+        let a = Run::load_all(&[ah.clone(), ae.clone()]).unwrap();
+        let b = Run::load_all(&[be.clone(), bh.clone()]).unwrap();
+        assert_eq!((a.split(), a.records.len()), ("easy+hard".to_string(), 6));
+        let c = Comparison::of(&a, &b, 500, 0).unwrap();
+        assert_eq!((c.split.as_str(), c.episodes), ("easy+hard", 6));
+        assert_eq!((c.metrics[1].a, c.metrics[1].b), (100.0, 0.0));
+        assert!(c.table().starts_with("paired comparison on easy+hard, 6 common episodes"), "{}", c.table());
+        // Pooled against one split alone: refused by split.
+        let err = Comparison::of(&a, &Run::load(&be).unwrap(), 100, 0).unwrap_err();
+        assert!(err.to_string().contains("split: A is easy+hard, B is easy"), "{err}");
+        // A side of two runs of one split, or of two policies: refused.
+        let err = Run::load_all(&[ae.clone(), be.clone()]).unwrap_err();
+        assert!(err.to_string().contains("split") && err.to_string().contains("are both easy"), "{err}");
+        let err = Run::load_all(&[ae, bh]).unwrap_err();
+        assert!(err.to_string().contains("the runs differ in policy"), "{err}");
     }
 
     #[test]

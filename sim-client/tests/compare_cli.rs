@@ -37,6 +37,9 @@ fn the_expert_and_random_compare_on_the_same_episodes() {
 
     let err = run(&["compare", &expert, &dir("random-3")]).unwrap_err();
     assert!(format!("{err:#}").contains("episodes: 1 only in A (easy-0003)"), "{err:#}");
+    // Comma-separated folders pool into one side; the same split twice is refused.
+    let err = run(&["compare", &format!("{expert},{}", dir("random-3")), &random]).unwrap_err();
+    assert!(format!("{err:#}").contains("are both easy"), "{err:#}");
     let err = run(&["compare", &expert, &dir("missing")]).unwrap_err();
     assert!(format!("{err:#}").contains("summary.json"), "{err:#}");
 }
