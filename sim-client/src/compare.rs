@@ -33,6 +33,8 @@ pub enum CompareError {
     Empty { path: PathBuf },
     #[error("{path}: episode {id} is recorded {count} times")]
     Duplicate { path: PathBuf, id: String, count: usize },
+    #[error("no run folder given")]
+    NoRun,
     #[error("the runs differ in {field}: {detail}")]
     Mismatch { field: &'static str, detail: String },
 }
@@ -64,6 +66,7 @@ impl Run {
 
     /// Pool run folders of different splits of one policy into one side.
     pub fn load_all(dirs: &[PathBuf]) -> Result<Self, CompareError> {
+        let Some(first) = dirs.first() else { return Err(CompareError::NoRun) };
         let mut parts = Vec::new();
         let mut records = Vec::new();
         for dir in dirs {
@@ -85,8 +88,7 @@ impl Run {
                 return Err(CompareError::Mismatch { field: "policy", detail: detail("evaluated different policies or sampling settings") });
             }
         }
-        let path = dirs.first().cloned().unwrap_or_default();
-        Self::from_parts(parts, records, &path)
+        Self::from_parts(parts, records, first)
     }
 
     fn from_parts(parts: Vec<(PathBuf, Summary)>, mut records: Vec<EpisodeRecord>, path: &Path) -> Result<Self, CompareError> {
@@ -381,6 +383,7 @@ mod tests {
         // A side of two runs of one split, or of two policies: refused.
         let err = Run::load_all(&[ae.clone(), be.clone()]).unwrap_err();
         assert!(err.to_string().contains("split") && err.to_string().contains("are both easy"), "{err}");
+        assert!(matches!(Run::load_all(&[]), Err(CompareError::NoRun)));
         let err = Run::load_all(&[ae, bh]).unwrap_err();
         assert!(err.to_string().contains("the runs differ in policy"), "{err}");
     }
