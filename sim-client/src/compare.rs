@@ -159,6 +159,15 @@ pub struct Comparison {
     pub seed: u64,
 }
 
+/// A p-value to three decimals; below 0.001 as `<0.001`, not as a 0 no test can give.
+fn p_text(p: f64) -> String {
+    if p < 0.001 {
+        "<0.001".to_string()
+    } else {
+        format!("{p:.3}")
+    }
+}
+
 /// Episode ids of a run, for the mismatch message.
 fn ids(run: &Run) -> BTreeSet<&str> {
     run.records.iter().map(|r| r.id.as_str()).collect()
@@ -269,13 +278,13 @@ impl Comparison {
             let name = format!("{} ({})", m.metric, m.unit);
             let interval = format!("[{:+.1}, {:+.1}]", m.interval.lo, m.interval.hi);
             s.push_str(&format!(
-                "{:<14} {:>8.1} {:>8.1} {:>+8.1}   {:<20} {:>7.3}{} {}\n",
+                "{:<14} {:>8.1} {:>8.1} {:>+8.1}   {:<20} {:>7}{} {}\n",
                 name,
                 m.a,
                 m.b,
                 m.difference,
                 interval,
-                m.p_value,
+                p_text(m.p_value),
                 if m.significant() { "*" } else { " " },
                 m.test
             ));
@@ -328,6 +337,7 @@ mod tests {
         let ne = &c.metrics[0];
         assert!(ne.difference < -50.0 && ne.significant() && ne.interval.hi < 0.0, "{ne:?}");
         assert!(c.table().contains("significant at the 5 % level: NE, SR, OSR, SPL"), "{}", c.table());
+        assert!(c.table().contains("<0.001*"), "McNemar's 2 / 2^20 prints as <0.001: {}", c.table());
 
         // One episode apart: McNemar p = 1, the SR interval straddles 0.
         let mut b2 = a.clone();
