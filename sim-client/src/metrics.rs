@@ -379,7 +379,7 @@ pub struct Summary {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub model: Option<ModelInfo>,
     /// 95 % intervals of NE / SR / OSR / SPL ([`crate::uncertainty`]);
-    /// absent for zero episodes and in summaries written before 22 Dec.
+    /// absent for zero episodes and in summaries written before 21 Dec, night.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub intervals: Option<RunIntervals>,
 }
