@@ -17,7 +17,7 @@ use std::path::{Path, PathBuf};
 use serde::Serialize;
 
 use crate::eval::{read_records, EvalError};
-use crate::metrics::{EndedBy, EpisodeRecord, Summary};
+use crate::metrics::{mean, EndedBy, EpisodeRecord, Summary};
 use crate::uncertainty::{mcnemar_exact_p, paired_bootstrap_interval, sign_flip_p, Interval, LEVEL};
 
 /// Why two runs could not be compared.
@@ -220,7 +220,7 @@ impl Comparison {
         let pairs: Vec<(&EpisodeRecord, &EpisodeRecord)> = a.records.iter().zip(&b.records).collect();
         let column = |f: &dyn Fn(&EpisodeRecord) -> f64| -> (Vec<f64>, Vec<f64>) { pairs.iter().map(|(x, y)| (f(x), f(y))).unzip() };
         let interval = |xa: &[f64], xb: &[f64]| paired_bootstrap_interval(xa, xb, resamples, seed).unwrap_or(Interval { lo: 0.0, hi: 0.0 });
-        let mean = |v: &[f64]| v.iter().sum::<f64>() / n as f64;
+        let mean_of = |v: &[f64]| mean(v.iter().copied());
 
         // A rate: per-episode 0 / 1, the exact McNemar test on the discordant episodes.
         let rate = |metric: &'static str, f: fn(&EpisodeRecord) -> bool| {
@@ -230,9 +230,9 @@ impl Comparison {
             MetricDifference {
                 metric,
                 unit: "%",
-                a: mean(&xa),
-                b: mean(&xb),
-                difference: mean(&xa) - mean(&xb),
+                a: mean_of(&xa),
+                b: mean_of(&xb),
+                difference: mean_of(&xa) - mean_of(&xb),
                 interval: interval(&xa, &xb),
                 p_value: mcnemar_exact_p(only_a, only_b),
                 test: format!("exact McNemar, A alone {only_a}, B alone {only_b}"),
@@ -245,9 +245,9 @@ impl Comparison {
             MetricDifference {
                 metric,
                 unit,
-                a: mean(&xa),
-                b: mean(&xb),
-                difference: mean(&differences),
+                a: mean_of(&xa),
+                b: mean_of(&xb),
+                difference: mean_of(&differences),
                 interval: interval(&xa, &xb),
                 p_value: sign_flip_p(&differences, resamples, seed),
                 test: "paired sign-flip permutation".to_string(),

@@ -286,7 +286,7 @@ pub fn run_split<'w>(
             }
         }
         if let Some(dir) = run.out_dir {
-            write_summary(dir, run.split, policy.name(), run.config.success_radius)?;
+            store_summary(dir, &Summary::in_progress(run.split, policy.name(), run.config.success_radius, &records))?;
         }
     }
     match run.out_dir {
@@ -336,7 +336,8 @@ impl RecordFile {
     }
 }
 
-/// Recompute `DIR/summary.json` from `DIR/episodes.jsonl`.
+/// Recompute `DIR/summary.json` from `DIR/episodes.jsonl`: the finished
+/// run's summary, intervals included.
 pub fn write_summary(dir: &Path, split: &str, policy: &str, success_radius: f64) -> Result<Summary, EvalError> {
     write_summary_with(dir, split, policy, success_radius, None)
 }
@@ -353,12 +354,20 @@ pub fn write_summary_with(
     let records = read_records(&dir.join("episodes.jsonl"))?;
     let mut summary = Summary::from_records(split, policy, success_radius, &records);
     summary.model = model.cloned();
+    store_summary(dir, &summary)?;
+    Ok(summary)
+}
+
+/// Write `summary` as `DIR/summary.json`, atomically (temp file, then
+/// rename), so a reader never sees half a file. The evaluation loops store
+/// a [`Summary::in_progress`] after every episode and the full summary of
+/// the file at the end.
+pub fn store_summary(dir: &Path, summary: &Summary) -> Result<(), EvalError> {
     let path = dir.join("summary.json");
-    let text = serde_json::to_string_pretty(&summary).map_err(|e| EvalError::Parse { path: path.clone(), line: 0, source: e })?;
+    let text = serde_json::to_string_pretty(summary).map_err(|e| EvalError::Parse { path: path.clone(), line: 0, source: e })?;
     let tmp = dir.join("summary.json.tmp");
     std::fs::write(&tmp, text).map_err(io(&tmp))?;
-    std::fs::rename(&tmp, &path).map_err(io(&path))?;
-    Ok(summary)
+    std::fs::rename(&tmp, &path).map_err(io(&path))
 }
 
 #[cfg(test)]
@@ -528,6 +537,54 @@ mod tests {
         assert_eq!(read_records(&path).unwrap().len(), 4);
         let on_disk: Summary = serde_json::from_str(&std::fs::read_to_string(dir.path().join("summary.json")).unwrap()).unwrap();
         assert_eq!(on_disk, full);
+    }
+
+    /// The summary rewritten after each episode leaves the intervals out
+    /// (a bootstrap over every episode so far: recomputed each time, a run
+    /// would be quadratic in its episodes); the one written at the end has
+    /// them and is the full aggregate of the file.
+    #[test]
+    fn only_the_summary_written_at_the_end_carries_the_intervals() {
+        /// The expert, peeking at `summary.json` before each episode.
+        struct Peeking<'a>(&'a Path, ExpertPolicy, Vec<Summary>);
+        impl Policy for Peeking<'_> {
+            fn name(&self) -> &str {
+                "expert"
+            }
+            fn needs_frames(&self) -> bool {
+                false
+            }
+            fn reset(&mut self, episode: &Episode) -> Result<(), PolicyError> {
+                if let Ok(text) = std::fs::read_to_string(self.0.join("summary.json")) {
+                    self.2.push(serde_json::from_str(&text).unwrap());
+                }
+                self.1.reset(episode)
+            }
+            fn act(&mut self, observation: &Observation<'_>) -> Result<ActionChunk, PolicyError> {
+                self.1.act(observation)
+            }
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let world = Boxes(vec![]);
+        let kin = Kinematics::new(&world, 1.0);
+        let eps: Vec<Episode> = (0..4)
+            .map(|k| Episode { id: format!("easy-{k:04}"), ..episode(vec![Primitive::Forward9m, Primitive::Stop], [18.0, 0.0, 10.0]) })
+            .collect();
+        let lookup = |_: &Episode| Some((kin, None));
+        let run = EvalRun { split: "easy", config: EvalConfig::default(), out_dir: Some(dir.path()), resume: false, progress: None };
+        let mut policy = Peeking(dir.path(), ExpertPolicy::default(), Vec::new());
+        let last = run_split(&run, &mut policy, &eps, &lookup).unwrap();
+        let records = read_records(&dir.path().join("episodes.jsonl")).unwrap();
+        let seen = policy.2;
+        assert_eq!(seen.len(), 3, "a summary after each of the first three episodes");
+        for (k, s) in seen.iter().enumerate() {
+            assert_eq!(*s, Summary::in_progress("easy", "expert", run.config.success_radius, &records[..=k]), "after {} episodes", k + 1);
+            assert_eq!(s.intervals, None);
+        }
+        let on_disk: Summary = serde_json::from_str(&std::fs::read_to_string(dir.path().join("summary.json")).unwrap()).unwrap();
+        assert!(on_disk.intervals.is_some());
+        assert_eq!(on_disk, Summary::from_records("easy", "expert", run.config.success_radius, &records));
+        assert_eq!(on_disk, last);
     }
 }
 

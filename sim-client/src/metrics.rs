@@ -324,8 +324,8 @@ pub struct ByLength {
 
 /// Mean of the values; 0 for none (a summary of zero episodes reports zeros, not NaN,
 /// so that the JSON stays valid).
-fn mean(values: impl Iterator<Item = f64>) -> f64 {
-    let (sum, n) = values.fold((0.0, 0usize), |(s, n), v| (s + v, n + 1));
+pub(crate) fn mean(values: impl IntoIterator<Item = f64>) -> f64 {
+    let (sum, n) = values.into_iter().fold((0.0, 0usize), |(s, n), v| (s + v, n + 1));
     if n == 0 {
         0.0
     } else {
@@ -385,18 +385,26 @@ pub struct Summary {
 }
 
 impl Summary {
-    /// Aggregate recorded episodes. The result does not depend on the order of
-    /// `records` (concurrent runs finish episodes out of order): floating-point
-    /// sums are taken in episode-id order.
+    /// Aggregate recorded episodes, with the 95 % intervals: the summary of a
+    /// finished run. The result does not depend on the order of `records`
+    /// (concurrent runs finish episodes out of order): floating-point sums are
+    /// taken in episode-id order.
     pub fn from_records(split: &str, policy: &str, success_radius: f64, records: &[EpisodeRecord]) -> Self {
-        let mut sorted: Vec<EpisodeRecord> = records.to_vec();
-        sorted.sort_by(|a, b| a.id.cmp(&b.id));
-        let records = &sorted[..];
+        Summary { intervals: RunIntervals::of(records), ..Summary::in_progress(split, policy, success_radius, records) }
+    }
+
+    /// [`Summary::from_records`] without the intervals: the summary an
+    /// evaluation rewrites after every episode. The intervals bootstrap over
+    /// all episodes so far, so recomputing them after each one would make a
+    /// run quadratic in its episodes; they are computed once, at the end.
+    pub fn in_progress(split: &str, policy: &str, success_radius: f64, records: &[EpisodeRecord]) -> Self {
+        let [short, medium, long] = length_thirds(records);
+        let mut records: Vec<&EpisodeRecord> = records.iter().collect();
+        records.sort_by(|a, b| a.id.cmp(&b.id));
         let mut ended_by = EndedByCounts::default();
-        for r in records {
+        for r in &records {
             ended_by.add(r.ended_by);
         }
-        let [short, medium, long] = length_thirds(records);
         let rate = |f: fn(&EpisodeRecord) -> bool| mean(records.iter().map(|r| f64::from(u8::from(f(r)))));
         Summary {
             split: split.to_string(),
@@ -432,7 +440,7 @@ impl Summary {
                 })
             },
             model: None,
-            intervals: RunIntervals::of(records),
+            intervals: None,
         }
     }
 
@@ -635,6 +643,16 @@ mod tests {
         assert!(i.sr.contains(s.sr) && i.osr.contains(s.osr) && i.spl.contains(s.spl) && i.ne.contains(s.ne), "{i:?}");
         assert!(i.ne.lo >= 0.0 && i.ne.hi <= 30.0, "NE values are 0 or 30: {i:?}");
         assert!(s.table().contains("95 % intervals: NE "), "{}", s.table());
+    }
+
+    #[test]
+    fn the_in_progress_summary_is_the_full_one_without_the_intervals() {
+        let records = [rec("e1", 30.0, false, EndedBy::Collision), rec("e0", 0.0, true, EndedBy::Stop), rec("e2", 5.0, true, EndedBy::Stop)];
+        let running = Summary::in_progress("easy", "p", 12.0, &records);
+        let full = Summary::from_records("easy", "p", 12.0, &records);
+        assert_eq!(running.intervals, None);
+        assert!(full.intervals.is_some());
+        assert_eq!(Summary { intervals: full.intervals.clone(), ..running }, full);
     }
 
     #[test]

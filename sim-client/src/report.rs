@@ -32,6 +32,7 @@ use crate::city::CityMap;
 use crate::episodes::Episode;
 use crate::eval::{read_records, EvalError};
 use crate::metrics::{goal_progress, length_thirds, EndedBy, EpisodeRecord, GroupMetrics, Summary};
+use crate::uncertainty::RunIntervals;
 
 /// Sub-folder of the report holding one map per episode.
 pub const MAPS_DIR: &str = "maps";
@@ -454,7 +455,12 @@ pub fn write_run_report(run_dir: &Path, episodes: &[Episode], maps: &[&CityMap])
     let records = read_records(&run_dir.join("episodes.jsonl"))?;
     let summary_path = run_dir.join("summary.json");
     let text = std::fs::read_to_string(&summary_path).map_err(io_err(&summary_path))?;
-    let summary: Summary = serde_json::from_str(&text).map_err(|source| ReportError::Json { path: summary_path.clone(), source })?;
+    let mut summary: Summary = serde_json::from_str(&text).map_err(|source| ReportError::Json { path: summary_path.clone(), source })?;
+    // A run stopped midway (or written before intervals existed) has a
+    // summary without them; the records give them.
+    if summary.intervals.is_none() {
+        summary.intervals = RunIntervals::of(&records);
+    }
     let frames = run_dir.join(crate::frames_out::FRAMES_DIR);
     write_report(&run_dir.join("report"), &summary, &records, episodes, maps, frames.is_dir().then_some(frames.as_path()))
 }
@@ -542,5 +548,13 @@ mod tests {
         }
         assert!(matches!(write_run_report(run_dir.path(), &eps[..1], &map_refs), Err(ReportError::MissingEpisode { .. })));
         assert!(matches!(write_run_report(run_dir.path(), &eps, &[]), Err(ReportError::UnknownMap { .. })));
+        // A summary without intervals (a run stopped midway, or an older one)
+        // still gets them in the report, from the records.
+        assert!(md.contains("95 % intervals: NE "), "{md}");
+        let summary_path = run_dir.path().join("summary.json");
+        let stripped = Summary { intervals: None, ..summary };
+        std::fs::write(&summary_path, serde_json::to_string(&stripped).unwrap()).unwrap();
+        let md_path = write_run_report(run_dir.path(), &eps, &map_refs).unwrap();
+        assert_eq!(std::fs::read_to_string(&md_path).unwrap(), md);
     }
 }

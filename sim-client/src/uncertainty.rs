@@ -24,7 +24,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::metrics::EpisodeRecord;
+use crate::metrics::{mean, EpisodeRecord};
 
 /// Coverage of every interval (two-sided).
 pub const LEVEL: f64 = 0.95;
@@ -80,10 +80,6 @@ fn quantile_sorted(sorted: &[f64], q: f64) -> f64 {
     }
 }
 
-fn mean(values: &[f64]) -> f64 {
-    values.iter().sum::<f64>() / values.len() as f64
-}
-
 /// Percentile bootstrap interval of the mean of `values`: `resamples` means
 /// of `n` values drawn with replacement, their 2.5 % and 97.5 % quantiles.
 /// `None` for no values or no resamples.
@@ -127,7 +123,7 @@ pub fn sign_flip_p(differences: &[f64], resamples: usize, seed: u64) -> f64 {
     if differences.is_empty() || resamples == 0 {
         return 1.0;
     }
-    let observed = mean(differences).abs();
+    let observed = mean(differences.iter().copied()).abs();
     // Equal means up to rounding count as "as far" (ties go to the null).
     let tolerance = 1e-12 * differences.iter().map(|d| d.abs()).sum::<f64>().max(1.0);
     let mut rng = ChaCha8Rng::seed_from_u64(seed);

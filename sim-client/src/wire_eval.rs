@@ -5,9 +5,10 @@
 //! (rendering is CPU work, so it belongs on a thread, not on the async
 //! runtime) and awaits the server between steps through the runtime's
 //! [`Handle`]. The main thread is the only writer of `episodes.jsonl`: it
-//! appends and syncs each finished episode as it arrives and recomputes
-//! `summary.json` from the file, which [`Summary::from_records`] makes
-//! independent of the (out of) order episodes finish in.
+//! appends and syncs each finished episode as it arrives and rewrites
+//! `summary.json` ([`Summary::in_progress`], without the intervals); at the
+//! end it recomputes the full summary from the file. Both are independent of
+//! the (out of) order episodes finish in.
 //!
 //! Reproducibility: every Plan carries a fixed seed derived from the run's
 //! seeds, the episode id and the step ([`plan_seed`]), so an episode gives the
@@ -32,7 +33,7 @@ use worldfly_proto::v1::{InfoResponse, PlanOptions, PlanRequest, PlanResponse};
 
 use crate::consensus;
 use crate::episodes::{stream_seed, Episode};
-use crate::eval::{write_summary_with, Camera, EpisodeRunner, EvalConfig, EvalError, ProgressFn, RecordFile};
+use crate::eval::{store_summary, write_summary_with, Camera, EpisodeRunner, EvalConfig, EvalError, ProgressFn, RecordFile};
 use crate::frames_out::EpisodeFrames;
 use crate::imagination::{try_compare, QualityMean};
 use crate::metrics::{EpisodeRecord, ModelInfo, Summary};
@@ -214,6 +215,13 @@ pub fn run_split_remote(
             return Err(WireError::UnknownMap { episode: e.id.clone(), map: e.map.clone() });
         }
     }
+    // After each episode: the cheap in-progress summary from the records in
+    // memory (the same as the file's); at the end: the full one of the file.
+    let store_progress = |dir: &Path, records: &[EpisodeRecord]| -> Result<(), WireError> {
+        let mut s = Summary::in_progress(run.split, run.policy, radius, records);
+        s.model = Some(model.clone());
+        Ok(store_summary(dir, &s)?)
+    };
     let summarise = |records: &[EpisodeRecord]| -> Result<Summary, WireError> {
         Ok(match run.out_dir {
             Some(dir) => write_summary_with(dir, run.split, run.policy, radius, Some(model))?,
@@ -274,8 +282,8 @@ pub fn run_split_remote(
                     p(records.len(), total, last);
                 }
             }
-            if run.out_dir.is_some() {
-                if let Err(e) = summarise(&records) {
+            if let Some(dir) = run.out_dir {
+                if let Err(e) = store_progress(dir, &records) {
                     abort.store(true, Ordering::Relaxed);
                     failure.get_or_insert(e);
                 }
