@@ -209,6 +209,19 @@ fn check_comparable(a: &Run, b: &Run) -> Result<(), CompareError> {
             detail: format!("{} (a run with another --seed or --episodes, or one not finished)", parts.join("; ")),
         });
     }
+    // The same ids are not yet the same episodes: every --seed numbers its
+    // episodes alike.
+    for (x, y) in a.records.iter().zip(&b.records) {
+        if let Some(d) = x.episode_difference(y.goal, y.expert_length) {
+            return Err(CompareError::Mismatch {
+                field: "episodes",
+                detail: format!(
+                    "{} has {} {} in A and {} in B: the runs flew other episodes under the same ids (another --seed)",
+                    x.id, d.field, d.recorded, d.other
+                ),
+            });
+        }
+    }
     Ok(())
 }
 
@@ -362,6 +375,15 @@ mod tests {
         let fewer = run(Path::new("f"), &a[..4], "easy");
         let err = Comparison::of(&ra, &fewer, 100, 0).unwrap_err();
         assert!(err.to_string().contains("episodes: 2 only in A (e4, e5)"), "{err}");
+        // Another --seed: the same ids, other routes.
+        let mut moved = a.clone();
+        moved[3].goal[0] += 40.0;
+        let err = Comparison::of(&ra, &run(Path::new("s"), &moved, "easy"), 100, 0).unwrap_err();
+        assert!(err.to_string().contains("episodes: e3 has goal") && err.to_string().contains("another --seed"), "{err}");
+        let mut longer = a.clone();
+        longer[0].expert_length += 9.0;
+        let err = Comparison::of(&ra, &run(Path::new("l"), &longer, "easy"), 100, 0).unwrap_err();
+        assert!(err.to_string().contains("e0 has expert_length 35 in A and 44 in B"), "{err}");
     }
 
     #[test]

@@ -15,7 +15,7 @@
 //! so a run killed at any moment loses at most the episode in flight, and
 //! `--resume` skips ids already recorded.
 
-use std::collections::{HashSet, VecDeque};
+use std::collections::{HashMap, HashSet, VecDeque};
 use std::fs::{File, OpenOptions};
 use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
@@ -206,6 +206,8 @@ pub enum EvalError {
     UnknownMap { episode: String, map: String },
     #[error(transparent)]
     Policy(#[from] PolicyError),
+    #[error("{path}: episode {id} was recorded with {field} {recorded}, this split's is {split}: the run used another --seed; resume with the run's --seed or use another --out")]
+    OtherEpisodes { path: PathBuf, id: String, field: &'static str, recorded: String, split: String },
 }
 
 fn io(path: &Path) -> impl Fn(std::io::Error) -> EvalError + '_ {
@@ -263,6 +265,7 @@ pub fn run_split<'w>(
     let (mut file, mut records) = match run.out_dir {
         Some(dir) => {
             let (f, r) = RecordFile::open(dir, run.resume)?;
+            check_resumable_records(&f.path, &r, episodes)?;
             (Some(f), r)
         }
         None => (None, Vec::new()),
@@ -293,6 +296,20 @@ pub fn run_split<'w>(
         Some(dir) => write_summary(dir, run.split, policy.name(), run.config.success_radius),
         None => Ok(Summary::from_records(run.split, policy.name(), run.config.success_radius, &records)),
     }
+}
+
+/// Refuse to resume `records` (read from `path`) over `episodes` when an id
+/// names another episode there: a run made with another `--seed` has the
+/// same ids for other routes, and mixing them would go unnoticed.
+pub fn check_resumable_records(path: &Path, records: &[EpisodeRecord], episodes: &[Episode]) -> Result<(), EvalError> {
+    let by_id: HashMap<&str, &Episode> = episodes.iter().map(|e| (e.id.as_str(), e)).collect();
+    for r in records {
+        let Some(e) = by_id.get(r.id.as_str()) else { continue };
+        if let Some(d) = r.episode_difference(e.goal, e.expert_length) {
+            return Err(EvalError::OtherEpisodes { path: path.to_path_buf(), id: r.id.clone(), field: d.field, recorded: d.recorded, split: d.other });
+        }
+    }
+    Ok(())
 }
 
 /// `DIR/episodes.jsonl` open for appending: one line per finished episode,
@@ -537,6 +554,15 @@ mod tests {
         assert_eq!(read_records(&path).unwrap().len(), 4);
         let on_disk: Summary = serde_json::from_str(&std::fs::read_to_string(dir.path().join("summary.json")).unwrap()).unwrap();
         assert_eq!(on_disk, full);
+        // Resuming with other episodes under the same ids (another --seed) is
+        // refused, naming the episode and the field, and nothing is lost.
+        let before = std::fs::read_to_string(&path).unwrap();
+        let mut other = eps.clone();
+        other[2].goal = [18.0, 9.0, 10.0];
+        let err = run_split(&resumed, &mut ExpertPolicy::default(), &other, &lookup).unwrap_err();
+        assert!(matches!(err, EvalError::OtherEpisodes { ref id, field: "goal", .. } if id == "easy-0002"), "{err}");
+        assert!(err.to_string().contains("another --seed"), "{err}");
+        assert_eq!(std::fs::read_to_string(&path).unwrap(), before);
     }
 
     /// The summary rewritten after each episode leaves the intervals out

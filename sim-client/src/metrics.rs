@@ -140,6 +140,23 @@ pub fn ndtw(agent: &[[f64; 3]], reference: &[[f64; 3]], radius: f64) -> Option<f
     Some((-prev[r.len()] / (r.len() as f64 * radius)).exp())
 }
 
+/// How far a recorded goal or expert length may lie from another record's
+/// (or a regenerated episode's) and still be the same episode. Episodes are
+/// regenerated bit for bit, so this only absorbs printing round-off.
+pub const SAME_EPISODE_TOLERANCE_M: f64 = 1e-6;
+
+/// Two episodes under one id that are not the same episode: ids are
+/// `easy-0003` whatever the `--seed`, so runs with another seed reuse them.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EpisodeDifference {
+    /// `goal` or `expert_length`, the first that differs.
+    pub field: &'static str,
+    /// This record's value.
+    pub recorded: String,
+    /// The other episode's value.
+    pub other: String,
+}
+
 /// One finished episode, as written to a line of `episodes.jsonl`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeRecord {
@@ -229,6 +246,24 @@ fn unit_noise_scale() -> f64 {
 }
 
 impl EpisodeRecord {
+    /// Whether this record was flown on the episode with `goal` and
+    /// `expert_length` (an [`Episode`](crate::episodes::Episode)'s, or
+    /// another record's of the same id): `None` when it was, else the first
+    /// field that differs.
+    pub fn episode_difference(&self, goal: [f64; 3], expert_length: f64) -> Option<EpisodeDifference> {
+        if (0..3).any(|k| (self.goal[k] - goal[k]).abs() > SAME_EPISODE_TOLERANCE_M) {
+            return Some(EpisodeDifference { field: "goal", recorded: format!("{:?}", self.goal), other: format!("{goal:?}") });
+        }
+        if (self.expert_length - expert_length).abs() > SAME_EPISODE_TOLERANCE_M {
+            return Some(EpisodeDifference {
+                field: "expert_length",
+                recorded: format!("{}", self.expert_length),
+                other: format!("{expert_length}"),
+            });
+        }
+        None
+    }
+
     /// Score a finished trajectory with every per-episode unit.
     pub fn score(
         id: impl Into<String>,

@@ -45,8 +45,6 @@ pub const REPORT_MD: &str = "report.md";
 const VIEW_PADDING_M: f64 = 25.0;
 /// Side of a map's (square) plotting area, pixels.
 const MAP_PLOT_PX: u32 = 640;
-/// Goal tolerance when checking that an episode matches its record (metres).
-const GOAL_MATCH_M: f64 = 1e-6;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ReportError {
@@ -101,24 +99,10 @@ fn outcome(r: &EpisodeRecord) -> (&'static str, RGBColor) {
 /// Check that `episode` is the one `record` was flown on (same goal and
 /// expert length), so a report never draws a run over the wrong split.
 fn check_match(record: &EpisodeRecord, episode: &Episode) -> Result<(), ReportError> {
-    let far = (0..3).any(|k| (record.goal[k] - episode.goal[k]).abs() > GOAL_MATCH_M);
-    if far {
-        return Err(ReportError::Mismatch {
-            id: record.id.clone(),
-            field: "goal",
-            recorded: format!("{:?}", record.goal),
-            split: format!("{:?}", episode.goal),
-        });
+    match record.episode_difference(episode.goal, episode.expert_length) {
+        None => Ok(()),
+        Some(d) => Err(ReportError::Mismatch { id: record.id.clone(), field: d.field, recorded: d.recorded, split: d.other }),
     }
-    if (record.expert_length - episode.expert_length).abs() > GOAL_MATCH_M {
-        return Err(ReportError::Mismatch {
-            id: record.id.clone(),
-            field: "expert_length",
-            recorded: format!("{}", record.expert_length),
-            split: format!("{}", episode.expert_length),
-        });
-    }
-    Ok(())
 }
 
 /// Sutherland-Hodgman: the part of a convex polygon inside an axis-aligned

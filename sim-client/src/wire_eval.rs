@@ -33,7 +33,7 @@ use worldfly_proto::v1::{InfoResponse, PlanOptions, PlanRequest, PlanResponse};
 
 use crate::consensus;
 use crate::episodes::{stream_seed, Episode};
-use crate::eval::{store_summary, write_summary_with, Camera, EpisodeRunner, EvalConfig, EvalError, ProgressFn, RecordFile};
+use crate::eval::{check_resumable_records, store_summary, write_summary_with, Camera, EpisodeRunner, EvalConfig, EvalError, ProgressFn, RecordFile};
 use crate::frames_out::EpisodeFrames;
 use crate::imagination::{try_compare, QualityMean};
 use crate::metrics::{EpisodeRecord, ModelInfo, Summary};
@@ -203,6 +203,7 @@ pub fn run_split_remote(
                 check_resumable(dir, run, model)?;
             }
             let (f, r) = RecordFile::open(dir, run.resume)?;
+            check_resumable_records(&dir.join("episodes.jsonl"), &r, episodes)?;
             (Some(f), r)
         }
         None => (None, Vec::new()),
