@@ -250,17 +250,18 @@ struct ReportArgs {
     /// report goes to DIR/report/.
     #[arg(long, value_name = "DIR")]
     run: PathBuf,
-    /// The run's --seed: the split is regenerated to draw the expert paths
-    /// (a wrong seed is detected and refused).
-    #[arg(long, default_value_t = CANONICAL_SEED)]
-    seed: u64,
+    /// The run's --seed (default: the one its summary.json records): the
+    /// split is regenerated to draw the expert paths (a wrong seed is
+    /// detected and refused).
+    #[arg(long)]
+    seed: Option<u64>,
 }
 
 #[derive(Args, Debug)]
 struct CompareArgs {
     /// Run A's --out folder (episodes.jsonl and summary.json); several
-    /// folders of one policy on different splits, comma-separated
-    /// (`runs/a-easy,runs/a-hard`), are pooled into one side.
+    /// folders of one policy on different splits or episode sets (`--seed`),
+    /// comma-separated (`runs/a-easy,runs/a-hard`), are pooled into one side.
     #[arg(value_name = "RUN_A", value_delimiter = ',', num_args = 1, required = true)]
     a: Vec<PathBuf>,
     /// Run B's folder(s), on the same splits and episodes as A.
@@ -480,6 +481,7 @@ fn evaluate(args: EvalArgs) -> Result<()> {
         };
         let run = EvalRun {
             split: split.name(),
+            episode_seed: args.seed,
             config: EvalConfig { max_steps: args.max_steps, success_radius: args.success_radius },
             out_dir: args.out.as_deref(),
             resume: args.resume,
@@ -505,7 +507,7 @@ fn evaluate(args: EvalArgs) -> Result<()> {
 
 /// `sim-client report --run DIR`: the report of a finished run, from its files.
 fn report(args: ReportArgs) -> Result<()> {
-    let split_name = crate::report::run_split_name(&args.run)?;
+    let (split_name, recorded_seed) = crate::report::run_episode_set(&args.run)?;
     let split = match split_name.as_str() {
         "easy" => Split::Easy,
         "hard" => Split::Hard,
@@ -513,7 +515,7 @@ fn report(args: ReportArgs) -> Result<()> {
         other => bail!("{}: summary.json field split: unknown split {other:?} (expected easy, hard or train)", args.run.display()),
     };
     let bench = load_benchmark()?;
-    let episodes = split_episodes(&bench, split, args.seed, None)?;
+    let episodes = split_episodes(&bench, split, args.seed.unwrap_or(recorded_seed), None)?;
     let maps: Vec<&crate::city::CityMap> = bench.contexts.iter().map(|c| &c.map).collect();
     let md = crate::report::write_run_report(&args.run, &episodes, &maps)?;
     println!("report: {}", md.display());
@@ -639,6 +641,7 @@ fn evaluate_remote(
     let frames_dir = args.out.filter(|_| args.save_frames).map(|d| d.join(crate::frames_out::FRAMES_DIR));
     let run = WireRun {
         split: split.name(),
+        episode_seed: args.seed,
         policy: &policy,
         out_dir: args.out,
         resume: args.resume,

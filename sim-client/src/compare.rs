@@ -18,6 +18,7 @@ use serde::Serialize;
 
 use crate::eval::{read_records, EvalError};
 use crate::metrics::{mean, EndedBy, EpisodeRecord, Summary};
+use crate::splits::CANONICAL_SEED;
 use crate::uncertainty::{mcnemar_exact_p, paired_bootstrap_interval, sign_flip_p, Interval, LEVEL};
 
 /// Why two runs could not be compared.
@@ -57,14 +58,22 @@ impl Run {
         let text = std::fs::read_to_string(&path).map_err(|source| CompareError::Io { path: path.clone(), source })?;
         let summary: Summary = serde_json::from_str(&text).map_err(|source| CompareError::Parse { path, source })?;
         let path = dir.join("episodes.jsonl");
-        let records = read_records(&path)?;
+        let mut records = read_records(&path)?;
         if records.is_empty() {
             return Err(CompareError::Empty { path });
+        }
+        // Every --seed numbers its episodes alike (easy-0003); another
+        // seed's are other episodes, kept apart when runs are pooled.
+        if summary.episode_seed != CANONICAL_SEED {
+            for r in &mut records {
+                r.id = format!("{}@seed{}", r.id, summary.episode_seed);
+            }
         }
         Self::from_parts(vec![(dir.to_path_buf(), summary)], records, &path)
     }
 
-    /// Pool run folders of different splits of one policy into one side.
+    /// Pool run folders of one policy on different splits, or on other
+    /// episode sets of a split (`--seed`), into one side.
     pub fn load_all(dirs: &[PathBuf]) -> Result<Self, CompareError> {
         let Some(first) = dirs.first() else { return Err(CompareError::NoRun) };
         let mut parts = Vec::new();
@@ -74,12 +83,13 @@ impl Run {
             parts.append(&mut run.parts);
             records.append(&mut run.records);
         }
-        parts.sort_by(|a, b| a.1.split.cmp(&b.1.split));
+        parts.sort_by(|a, b| (&a.1.split, a.1.episode_seed).cmp(&(&b.1.split, b.1.episode_seed)));
         for w in parts.windows(2) {
             let ((da, a), (db, b)) = (&w[0], &w[1]);
-            let detail = |what: &str| format!("{} and {} {what} (pool one policy's runs of different splits)", da.display(), db.display());
-            if a.split == b.split {
-                return Err(CompareError::Mismatch { field: "split", detail: detail(&format!("are both {}", a.split)) });
+            let detail =
+                |what: &str| format!("{} and {} {what} (pool one policy's runs of different splits or --seed)", da.display(), db.display());
+            if a.split == b.split && a.episode_seed == b.episode_seed {
+                return Err(CompareError::Mismatch { field: "split", detail: detail(&format!("are both {}", part_name(a))) });
             }
             if a.success_radius != b.success_radius {
                 return Err(CompareError::Mismatch { field: "success_radius", detail: detail("use different radii") });
@@ -101,9 +111,10 @@ impl Run {
         Ok(Run { parts, records })
     }
 
-    /// The split, or the pooled splits joined by `+`.
+    /// The split, or the pooled splits joined by `+`; an episode set
+    /// other than the canonical one is named with its seed (`easy@seed1`).
     pub fn split(&self) -> String {
-        self.parts.iter().map(|(_, s)| s.split.as_str()).collect::<Vec<_>>().join("+")
+        self.parts.iter().map(|(_, s)| part_name(s)).collect::<Vec<_>>().join("+")
     }
 
     fn success_radius(&self) -> f64 {
@@ -119,6 +130,14 @@ impl Run {
             s.push_str(&format!(", consensus {n}"));
         }
         s
+    }
+}
+
+/// A run's split, with its `--seed` unless canonical.
+fn part_name(summary: &Summary) -> String {
+    match summary.episode_seed {
+        CANONICAL_SEED => summary.split.clone(),
+        seed => format!("{}@seed{seed}", summary.split),
     }
 }
 

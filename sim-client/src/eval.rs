@@ -246,6 +246,8 @@ pub type WorldFn<'w> = dyn Fn(&Episode) -> Option<(Kinematics<'w>, Option<&'w dy
 /// Where and how to evaluate a split.
 pub struct EvalRun<'a> {
     pub split: &'a str,
+    /// `--seed` of `episodes`, recorded in the summary.
+    pub episode_seed: u64,
     pub config: EvalConfig,
     pub out_dir: Option<&'a Path>,
     pub resume: bool,
@@ -272,6 +274,8 @@ pub fn run_split<'w>(
     };
     let done: HashSet<String> = records.iter().map(|r| r.id.clone()).collect();
     let total = episodes.len();
+    let name = policy.name().to_string();
+    let info = RunInfo { split: run.split, policy: &name, episode_seed: run.episode_seed, success_radius: run.config.success_radius, model: None };
     for episode in episodes {
         if done.contains(&episode.id) {
             continue;
@@ -289,12 +293,12 @@ pub fn run_split<'w>(
             }
         }
         if let Some(dir) = run.out_dir {
-            store_summary(dir, &Summary::in_progress(run.split, policy.name(), run.config.success_radius, &records))?;
+            store_summary(dir, &info.summary_in_progress(&records))?;
         }
     }
     match run.out_dir {
-        Some(dir) => write_summary(dir, run.split, policy.name(), run.config.success_radius),
-        None => Ok(Summary::from_records(run.split, policy.name(), run.config.success_radius, &records)),
+        Some(dir) => write_summary(dir, &info),
+        None => Ok(info.summary(&records)),
     }
 }
 
@@ -353,24 +357,39 @@ impl RecordFile {
     }
 }
 
-/// Recompute `DIR/summary.json` from `DIR/episodes.jsonl`: the finished
-/// run's summary, intervals included.
-pub fn write_summary(dir: &Path, split: &str, policy: &str, success_radius: f64) -> Result<Summary, EvalError> {
-    write_summary_with(dir, split, policy, success_radius, None)
+/// What `summary.json` says about a run besides its episodes.
+#[derive(Debug, Clone, Copy)]
+pub struct RunInfo<'a> {
+    pub split: &'a str,
+    pub policy: &'a str,
+    /// `--seed` of the episode set.
+    pub episode_seed: u64,
+    pub success_radius: f64,
+    /// The served model, for `server:` policies.
+    pub model: Option<&'a ModelInfo>,
 }
 
-/// [`write_summary`], also recording the served model (run metadata that
-/// `episodes.jsonl` does not hold).
-pub fn write_summary_with(
-    dir: &Path,
-    split: &str,
-    policy: &str,
-    success_radius: f64,
-    model: Option<&ModelInfo>,
-) -> Result<Summary, EvalError> {
+impl RunInfo<'_> {
+    /// The finished run's summary of `records`, intervals included.
+    pub fn summary(&self, records: &[EpisodeRecord]) -> Summary {
+        self.label(Summary::from_records(self.split, self.policy, self.success_radius, records))
+    }
+
+    /// The summary rewritten after each episode ([`Summary::in_progress`]).
+    pub fn summary_in_progress(&self, records: &[EpisodeRecord]) -> Summary {
+        self.label(Summary::in_progress(self.split, self.policy, self.success_radius, records))
+    }
+
+    fn label(&self, summary: Summary) -> Summary {
+        Summary { episode_seed: self.episode_seed, model: self.model.cloned(), ..summary }
+    }
+}
+
+/// Recompute `DIR/summary.json` from `DIR/episodes.jsonl`: the finished
+/// run's summary, intervals included.
+pub fn write_summary(dir: &Path, info: &RunInfo<'_>) -> Result<Summary, EvalError> {
     let records = read_records(&dir.join("episodes.jsonl"))?;
-    let mut summary = Summary::from_records(split, policy, success_radius, &records);
-    summary.model = model.cloned();
+    let summary = info.summary(&records);
     store_summary(dir, &summary)?;
     Ok(summary)
 }
@@ -539,7 +558,7 @@ mod tests {
             eps.push(e);
         }
         let lookup = |_: &Episode| Some((kin, None));
-        let run = EvalRun { split: "easy", config: EvalConfig::default(), out_dir: Some(dir.path()), resume: false, progress: None };
+        let run = EvalRun { split: "easy", episode_seed: 0, config: EvalConfig::default(), out_dir: Some(dir.path()), resume: false, progress: None };
         let full = run_split(&run, &mut ExpertPolicy::default(), &eps, &lookup).unwrap();
         assert_eq!(full.episodes, 4);
         assert_eq!(full.sr, 1.0);
@@ -597,7 +616,7 @@ mod tests {
             .map(|k| Episode { id: format!("easy-{k:04}"), ..episode(vec![Primitive::Forward9m, Primitive::Stop], [18.0, 0.0, 10.0]) })
             .collect();
         let lookup = |_: &Episode| Some((kin, None));
-        let run = EvalRun { split: "easy", config: EvalConfig::default(), out_dir: Some(dir.path()), resume: false, progress: None };
+        let run = EvalRun { split: "easy", episode_seed: 0, config: EvalConfig::default(), out_dir: Some(dir.path()), resume: false, progress: None };
         let mut policy = Peeking(dir.path(), ExpertPolicy::default(), Vec::new());
         let last = run_split(&run, &mut policy, &eps, &lookup).unwrap();
         let records = read_records(&dir.path().join("episodes.jsonl")).unwrap();

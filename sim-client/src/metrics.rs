@@ -383,6 +383,11 @@ pub fn length_thirds(records: &[EpisodeRecord]) -> [Vec<&EpisodeRecord>; 3] {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Summary {
     pub split: String,
+    /// `--seed` of the episode set (0, the canonical benchmark, in summaries
+    /// written before 22 Dec, when every logged run used it; `compare` also
+    /// checks the episodes' goals, so one that did not is still refused).
+    #[serde(default)]
+    pub episode_seed: u64,
     pub policy: String,
     pub episodes: usize,
     pub success_radius: f64,
@@ -443,6 +448,7 @@ impl Summary {
         let rate = |f: fn(&EpisodeRecord) -> bool| mean(records.iter().map(|r| f64::from(u8::from(f(r)))));
         Summary {
             split: split.to_string(),
+            episode_seed: crate::splits::CANONICAL_SEED,
             policy: policy.to_string(),
             episodes: records.len(),
             success_radius,
@@ -483,8 +489,12 @@ impl Summary {
     /// followed by the path-length breakdown.
     pub fn table(&self) -> String {
         let mut s = String::new();
+        let seed = match self.episode_seed {
+            crate::splits::CANONICAL_SEED => String::new(),
+            other => format!(" (episode seed {other})"),
+        };
         s.push_str(&format!(
-            "split {} | policy {} | {} episodes | success radius {} m\n",
+            "split {}{seed} | policy {} | {} episodes | success radius {} m\n",
             self.split, self.policy, self.episodes, self.success_radius
         ));
         s.push_str("  NE (m)   SR (%)  OSR (%)  SPL (%)  Coll (%)  Steps\n");
@@ -717,7 +727,9 @@ mod tests {
         obj.remove("goal_progress");
         obj.remove("closer_rate");
         obj.remove("intervals");
+        obj.remove("episode_seed");
         let old: Summary = serde_json::from_value(v).unwrap();
+        assert_eq!(old.episode_seed, crate::splits::CANONICAL_SEED);
         assert_eq!(old.goal_progress, 0.0);
         assert_eq!(old.closer_rate, 0.0);
         assert_eq!(old.intervals, None);

@@ -449,12 +449,13 @@ pub fn write_run_report(run_dir: &Path, episodes: &[Episode], maps: &[&CityMap])
     write_report(&run_dir.join("report"), &summary, &records, episodes, maps, frames.is_dir().then_some(frames.as_path()))
 }
 
-/// The split name a run folder was evaluated on, from its `summary.json`.
-pub fn run_split_name(run_dir: &Path) -> Result<String, ReportError> {
+/// The split name and episode seed a run folder was evaluated on, from its
+/// `summary.json`.
+pub fn run_episode_set(run_dir: &Path) -> Result<(String, u64), ReportError> {
     let path = run_dir.join("summary.json");
     let text = std::fs::read_to_string(&path).map_err(io_err(&path))?;
     let summary: Summary = serde_json::from_str(&text).map_err(|source| ReportError::Json { path: path.clone(), source })?;
-    Ok(summary.split)
+    Ok((summary.split, summary.episode_seed))
 }
 
 #[cfg(test)]
@@ -494,7 +495,7 @@ mod tests {
         let eps = b.generate(Split::Hard, 0, 2).unwrap();
         let run_dir = tempfile::tempdir().unwrap();
         let world = |e: &Episode| b.context(&e.map).map(|c| (c.kinematics(), None));
-        let run = EvalRun { split: "hard", config: EvalConfig::default(), out_dir: Some(run_dir.path()), resume: false, progress: None };
+        let run = EvalRun { split: "hard", episode_seed: 0, config: EvalConfig::default(), out_dir: Some(run_dir.path()), resume: false, progress: None };
         let summary = run_split(&run, &mut ExpertPolicy::default(), &eps, &world).unwrap();
         assert_eq!(summary.episodes, 2);
         let map_refs: Vec<&CityMap> = b.contexts.iter().map(|c| &c.map).collect();

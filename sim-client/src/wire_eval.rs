@@ -33,7 +33,7 @@ use worldfly_proto::v1::{InfoResponse, PlanOptions, PlanRequest, PlanResponse};
 
 use crate::consensus;
 use crate::episodes::{stream_seed, Episode};
-use crate::eval::{check_resumable_records, store_summary, write_summary_with, Camera, EpisodeRunner, EvalConfig, EvalError, ProgressFn, RecordFile};
+use crate::eval::{check_resumable_records, store_summary, write_summary, RunInfo, Camera, EpisodeRunner, EvalConfig, EvalError, ProgressFn, RecordFile};
 use crate::frames_out::EpisodeFrames;
 use crate::imagination::{try_compare, QualityMean};
 use crate::metrics::{EpisodeRecord, ModelInfo, Summary};
@@ -131,6 +131,8 @@ pub async fn check_servers(pool: &ServerPool, settings: &WireSettings) -> Result
 /// Where to write and what to call the run.
 pub struct WireRun<'a> {
     pub split: &'a str,
+    /// `--seed` of the episodes, recorded in the summary.
+    pub episode_seed: u64,
     /// `server:<model_id>` by convention.
     pub policy: &'a str,
     pub out_dir: Option<&'a Path>,
@@ -148,6 +150,15 @@ fn check_resumable(dir: &Path, run: &WireRun<'_>, model: &ModelInfo) -> Result<(
     let Ok(text) = std::fs::read_to_string(&path) else { return Ok(()) };
     let old: Summary = serde_json::from_str(&text)
         .map_err(|e| WireError::Resume(format!("{}: {e}; remove it or use another --out", path.display())))?;
+    if old.episode_seed != run.episode_seed {
+        return Err(WireError::Resume(format!(
+            "{} holds episodes of --seed {}, not {}; resume with --seed {} or use another --out",
+            dir.display(),
+            old.episode_seed,
+            run.episode_seed,
+            old.episode_seed
+        )));
+    }
     if old.policy != run.policy || old.split != run.split {
         return Err(WireError::Resume(format!(
             "{} holds split {} with policy {}, not split {} with policy {}; use another --out",
@@ -218,19 +229,11 @@ pub fn run_split_remote(
     }
     // After each episode: the cheap in-progress summary from the records in
     // memory (the same as the file's); at the end: the full one of the file.
-    let store_progress = |dir: &Path, records: &[EpisodeRecord]| -> Result<(), WireError> {
-        let mut s = Summary::in_progress(run.split, run.policy, radius, records);
-        s.model = Some(model.clone());
-        Ok(store_summary(dir, &s)?)
-    };
+    let info = RunInfo { split: run.split, policy: run.policy, episode_seed: run.episode_seed, success_radius: radius, model: Some(model) };
     let summarise = |records: &[EpisodeRecord]| -> Result<Summary, WireError> {
         Ok(match run.out_dir {
-            Some(dir) => write_summary_with(dir, run.split, run.policy, radius, Some(model))?,
-            None => {
-                let mut s = Summary::from_records(run.split, run.policy, radius, records);
-                s.model = Some(model.clone());
-                s
-            }
+            Some(dir) => write_summary(dir, &info)?,
+            None => info.summary(records),
         })
     };
     let next = AtomicUsize::new(0);
@@ -284,7 +287,7 @@ pub fn run_split_remote(
                 }
             }
             if let Some(dir) = run.out_dir {
-                if let Err(e) = store_progress(dir, &records) {
+                if let Err(e) = store_summary(dir, &info.summary_in_progress(&records)).map_err(WireError::from) {
                     abort.store(true, Ordering::Relaxed);
                     failure.get_or_insert(e);
                 }

@@ -156,7 +156,7 @@ async fn evaluate(url: &str, s: WireSettings, eps: Vec<Episode>, out: &Path, fra
         let world_fn = |_: &Episode| Some((Kinematics::new(&world, 1.0), &XCamera as &dyn Camera));
         let frames_dir = out.join(worldfly_sim::frames_out::FRAMES_DIR);
         let save_frames = frames.then_some(frames_dir.as_path());
-        let run = WireRun { split: "easy", policy: "server:scripted", out_dir: Some(&out), resume: false, progress: None, save_frames };
+        let run = WireRun { split: "easy", episode_seed: 0, policy: "server:scripted", out_dir: Some(&out), resume: false, progress: None, save_frames };
         run_split_remote(&handle, &pool, &model, &run, &s, &eps, &world_fn)?;
         Ok((model, std::fs::read_to_string(out.join("summary.json")).unwrap()))
     })
