@@ -150,15 +150,6 @@ fn check_resumable(dir: &Path, run: &WireRun<'_>, model: &ModelInfo) -> Result<(
     let Ok(text) = std::fs::read_to_string(&path) else { return Ok(()) };
     let old: Summary = serde_json::from_str(&text)
         .map_err(|e| WireError::Resume(format!("{}: {e}; remove it or use another --out", path.display())))?;
-    if old.episode_seed != run.episode_seed {
-        return Err(WireError::Resume(format!(
-            "{} holds episodes of --seed {}, not {}; resume with --seed {} or use another --out",
-            dir.display(),
-            old.episode_seed,
-            run.episode_seed,
-            old.episode_seed
-        )));
-    }
     if old.policy != run.policy || old.split != run.split {
         return Err(WireError::Resume(format!(
             "{} holds split {} with policy {}, not split {} with policy {}; use another --out",
