@@ -72,6 +72,9 @@ pub struct Benchmark {
     pub expert: ExpertParams,
     /// Size of the `easy` split that `train` is kept disjoint from.
     pub easy_episodes: usize,
+    /// Size of the canonical `train` split that other seeds' `easy` splits
+    /// are kept disjoint from.
+    pub train_episodes: usize,
 }
 
 impl Benchmark {
@@ -146,6 +149,7 @@ impl Benchmark {
             sampling,
             expert: ExpertParams::default(),
             easy_episodes: TEST_EPISODES,
+            train_episodes: TRAIN_EPISODES,
         })
     }
 
@@ -183,7 +187,16 @@ impl Benchmark {
         count: usize,
         progress: &(dyn Fn(usize, usize) + Sync),
     ) -> Result<Vec<Episode>, SplitError> {
-        let exclude = if split == Split::Train { self.generate(Split::Easy, seed, self.easy_episodes)? } else { Vec::new() };
+        let exclude = match split {
+            // Each seed's train split leaves out that seed's TEST-EASY routes.
+            Split::Train => self.generate(Split::Easy, seed, self.easy_episodes)?,
+            // TEST-EASY of another seed is a fresh set of held-out routes for
+            // models trained on the canonical train split, which shares its
+            // intersections: it leaves that split's routes out too (without
+            // this, 23 of seed 1's 100 coincided with training routes).
+            Split::Easy if seed != CANONICAL_SEED => self.generate(Split::Train, CANONICAL_SEED, self.train_episodes)?,
+            Split::Easy | Split::Hard => Vec::new(),
+        };
         self.generate_excluding(split, seed, count, &exclude, progress)
     }
 
@@ -232,7 +245,7 @@ impl Benchmark {
 
 /// Bump when the meaning of cached episodes changes in a way the spot check
 /// below cannot see.
-const CACHE_VERSION: u32 = 1;
+const CACHE_VERSION: u32 = 2;
 
 fn fnv1a(bytes: &[u8]) -> u64 {
     bytes.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ u64::from(*b)).wrapping_mul(0x0100_0000_01b3))
@@ -263,6 +276,7 @@ impl Benchmark {
             "sampling": self.sampling,
             "expert": self.expert,
             "easy_episodes": self.easy_episodes,
+            "train_episodes": self.train_episodes,
             "train": self.train_intersections,
             "hard": self.hard_intersections,
         });
@@ -350,6 +364,7 @@ mod tests {
         // Shorter routes keep the debug-build test fast; the limits still apply.
         b.sampling.max_route = 150.0;
         b.easy_episodes = 6;
+        b.train_episodes = 40;
         b
     }
 
@@ -409,6 +424,13 @@ mod tests {
         tampered[0].instruction = "stale".into();
         std::fs::write(&file, serde_json::to_string(&tampered).unwrap()).unwrap();
         assert_eq!(b.generate_cached(Split::Hard, 1, 4, dir.path(), &|_, _| {}).unwrap(), hard);
+        // Another seed's TEST-EASY shares no episode with the canonical
+        // train split either (drawn without that rule, it would).
+        let canonical_train = b.generate(Split::Train, CANONICAL_SEED, b.train_episodes).unwrap();
+        assert!(!overlapping(&canonical_train, &easy));
+        let unfiltered = b.generate_excluding(Split::Easy, 1, b.easy_episodes, &[], &|_, _| {}).unwrap();
+        assert!(overlapping(&canonical_train, &unfiltered), "the check above would pass vacuously");
+        assert_eq!(b.generate(Split::Easy, CANONICAL_SEED, b.easy_episodes).unwrap(), b.generate_excluding(Split::Easy, CANONICAL_SEED, b.easy_episodes, &[], &|_, _| {}).unwrap(), "the canonical TEST-EASY is unchanged");
         // Every demonstration replays to success with SPL 1.
         for e in easy.iter().chain(&hard) {
             let ctx = b.context(&e.map).unwrap();
