@@ -45,7 +45,9 @@ fn an_expert_run_writes_the_report_and_frames_and_report_regenerates_it() {
     assert_eq!(read(&map), before, "and the same maps");
 }
 
-/// A run on another episode set (`--seed 3`) records its seed: `report
+/// A run on another episode set (`--seed 3`; TEST-HARD, whose other sets
+/// need no canonical train split to stay clear of, so the debug build stays
+/// fast) records its seed: `report
 /// --run` regenerates that set without being told, `--resume` with the
 /// canonical seed is refused, and `compare` keeps the two sets apart.
 #[test]
@@ -53,17 +55,17 @@ fn the_episode_seed_is_recorded_and_followed() {
     let out = tempfile::tempdir().unwrap();
     let (seeded, canonical) = (out.path().join("seed3"), out.path().join("seed0"));
     let (s3, s0) = (seeded.to_str().unwrap(), canonical.to_str().unwrap());
-    run(&["--split", "easy", "--policy", "expert", "--episodes", "2", "--seed", "3", "--out", s3]);
-    run(&["--split", "easy", "--policy", "expert", "--episodes", "2", "--out", s0]);
+    run(&["--split", "hard", "--policy", "expert", "--episodes", "2", "--seed", "3", "--out", s3]);
+    run(&["--split", "hard", "--policy", "expert", "--episodes", "2", "--out", s0]);
     let summary: worldfly_sim::metrics::Summary = serde_json::from_slice(&read(&seeded.join("summary.json"))).unwrap();
     assert_eq!(summary.episode_seed, 3);
-    assert!(summary.table().starts_with("split easy (episode seed 3) |"), "{}", summary.table());
+    assert!(summary.table().starts_with("split hard (episode seed 3) |"), "{}", summary.table());
     let md = read(&seeded.join("report").join("report.md"));
     std::fs::remove_dir_all(seeded.join("report")).unwrap();
     run(&["report", "--run", s3]);
     assert_eq!(read(&seeded.join("report").join("report.md")), md);
 
-    let mut full = vec!["sim-client", "--split", "easy", "--policy", "expert", "--episodes", "2", "--out", s3, "--resume"];
+    let mut full = vec!["sim-client", "--split", "hard", "--policy", "expert", "--episodes", "2", "--out", s3, "--resume"];
     let err = worldfly_sim::cli::main_with_args(full.clone()).unwrap_err();
     assert!(format!("{err:#}").contains("another --seed"), "{err:#}");
     full.extend(["--seed", "3"]);
@@ -73,8 +75,8 @@ fn the_episode_seed_is_recorded_and_followed() {
     // pairs with the other.
     let both = format!("{s0},{s3}");
     let err = worldfly_sim::cli::main_with_args(["sim-client", "compare", s0, s3]).unwrap_err();
-    assert!(format!("{err:#}").contains("split: A is easy, B is easy@seed3"), "{err:#}");
+    assert!(format!("{err:#}").contains("split: A is hard, B is hard@seed3"), "{err:#}");
     worldfly_sim::cli::main_with_args(["sim-client", "compare", &both, &both]).unwrap();
     let err = worldfly_sim::cli::main_with_args(["sim-client", "compare", &format!("{s3},{s3}"), &both]).unwrap_err();
-    assert!(format!("{err:#}").contains("are both easy@seed3"), "{err:#}");
+    assert!(format!("{err:#}").contains("are both hard@seed3"), "{err:#}");
 }
