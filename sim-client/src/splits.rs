@@ -12,7 +12,9 @@
 //! accepted candidates in index order. Candidates are sampled in parallel batches
 //! and the result does not depend on the thread count. `easy` is drawn first;
 //! `train` rejects any candidate whose start and goal both lie within 3 m of an
-//! `easy` episode's, so the two are disjoint for every seed.
+//! `easy` episode's, so the two are disjoint for every seed. `easy` of a
+//! non-canonical seed also rejects the canonical `train` split's routes, so
+//! it is a further held-out set for models trained on that split.
 
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
