@@ -370,7 +370,8 @@ where
 
 fn load_benchmark() -> Result<Benchmark> {
     let t = Instant::now();
-    let b = Benchmark::canonical().context("building the benchmark maps and intersection partition")?;
+    let mut b = Benchmark::canonical().context("building the benchmark maps and intersection partition")?;
+    b.cache_dir = cache_dir();
     eprintln!(
         "benchmark: {} maps, {} train/easy intersections, {} hard intersections ({:.1} s)",
         b.contexts.len(),
@@ -405,11 +406,8 @@ fn split_episodes(bench: &Benchmark, split: Split, seed: u64, limit: Option<usiz
     );
     bar.set_message(split.name());
     let on_progress = |done: usize, _: usize| bar.set_position(done as u64);
-    let mut eps = match cache_dir() {
-        Some(dir) => bench.generate_cached(split, seed, count, &dir, &on_progress),
-        None => bench.generate_with_progress(split, seed, count, &on_progress),
-    }
-    .with_context(|| format!("generating split {split}"))?;
+    let mut eps =
+        bench.generate_with_progress(split, seed, count, &on_progress).with_context(|| format!("generating split {split}"))?;
     bar.finish_and_clear();
     if let Some(n) = limit {
         eps.truncate(n);

@@ -77,6 +77,11 @@ pub struct Benchmark {
     /// Size of the canonical `train` split that other seeds' `easy` splits
     /// are kept disjoint from.
     pub train_episodes: usize,
+    /// Where generated splits are kept between runs (see
+    /// [`Benchmark::generate_with_progress`]); `None` generates every time.
+    /// Splits generated on the way to another (the ones a split is kept
+    /// disjoint from) go through it too.
+    pub cache_dir: Option<std::path::PathBuf>,
 }
 
 impl Benchmark {
@@ -152,6 +157,7 @@ impl Benchmark {
             expert: ExpertParams::default(),
             easy_episodes: TEST_EPISODES,
             train_episodes: TRAIN_EPISODES,
+            cache_dir: None,
         })
     }
 
@@ -181,8 +187,28 @@ impl Benchmark {
         self.generate_with_progress(split, seed, count, &|_, _| {})
     }
 
-    /// As [`Benchmark::generate`], calling `progress(accepted, count)` after each batch.
+    /// As [`Benchmark::generate`], calling `progress(accepted, count)` after
+    /// each batch. With a [`Benchmark::cache_dir`], the result is kept there
+    /// and read back next time, after a spot check that it is what this code
+    /// would generate.
     pub fn generate_with_progress(
+        &self,
+        split: Split,
+        seed: u64,
+        count: usize,
+        progress: &(dyn Fn(usize, usize) + Sync),
+    ) -> Result<Vec<Episode>, SplitError> {
+        match &self.cache_dir {
+            Some(dir) => self.generate_cached(split, seed, count, dir, progress),
+            None => self.generate_uncached(split, seed, count, progress),
+        }
+    }
+
+    /// Generate the split itself; the splits it is kept disjoint from come
+    /// through [`Benchmark::generate`], so from the cache when there is one
+    /// (another seed's TEST-EASY needs the canonical train split, minutes to
+    /// plan, and a train split needs its seed's TEST-EASY).
+    fn generate_uncached(
         &self,
         split: Split,
         seed: u64,
@@ -254,14 +280,14 @@ fn fnv1a(bytes: &[u8]) -> u64 {
 }
 
 impl Benchmark {
-    /// As [`Benchmark::generate_with_progress`], but keeps the result in
-    /// `cache_dir` (the full `train` split takes minutes to plan). The file name
+    /// Generate through the split cache in `cache_dir` (the full `train` split
+    /// takes minutes to plan). The file name
     /// carries a fingerprint of the maps, the sampling and expert settings, the
     /// split, seed and count; on load, the first and last episodes are
     /// regenerated from their candidate streams and compared, so a cache written
     /// by different generator code is detected and replaced rather than used.
     /// Cache I/O problems never fail generation (they are logged).
-    pub fn generate_cached(
+    fn generate_cached(
         &self,
         split: Split,
         seed: u64,
@@ -293,7 +319,7 @@ impl Benchmark {
                 _ => tracing::warn!(path = %path.display(), "split cache is stale or unreadable; regenerating"),
             }
         }
-        let eps = self.generate_with_progress(split, seed, count, progress)?;
+        let eps = self.generate_uncached(split, seed, count, progress)?;
         let write = || -> std::io::Result<()> {
             std::fs::create_dir_all(cache_dir)?;
             let tmp = path.with_extension("json.tmp");
@@ -419,13 +445,14 @@ mod tests {
         assert_ne!(b.generate(Split::Hard, 2, 4).unwrap(), hard);
         // The cache returns the same episodes, and detects a stale file.
         let dir = tempfile::tempdir().unwrap();
-        let cached = b.generate_cached(Split::Hard, 1, 4, dir.path(), &|_, _| {}).unwrap();
-        assert_eq!(cached, hard);
+        let mut cached_bench = small_benchmark();
+        cached_bench.cache_dir = Some(dir.path().to_path_buf());
+        assert_eq!(cached_bench.generate(Split::Hard, 1, 4).unwrap(), hard);
         let file = std::fs::read_dir(dir.path()).unwrap().next().unwrap().unwrap().path();
         let mut tampered = hard.clone();
         tampered[0].instruction = "stale".into();
         std::fs::write(&file, serde_json::to_string(&tampered).unwrap()).unwrap();
-        assert_eq!(b.generate_cached(Split::Hard, 1, 4, dir.path(), &|_, _| {}).unwrap(), hard);
+        assert_eq!(cached_bench.generate(Split::Hard, 1, 4).unwrap(), hard);
         // Another seed's TEST-EASY shares no episode with the canonical
         // train split either (drawn without that rule, it would).
         let canonical_train = b.generate(Split::Train, CANONICAL_SEED, b.train_episodes).unwrap();
@@ -439,5 +466,27 @@ mod tests {
             let r = run_episode(&mut ExpertPolicy::default(), e, ctx.kinematics(), None, EvalConfig::default()).unwrap();
             assert_eq!((r.success, r.spl, r.ended_by), (true, 1.0, EndedBy::Stop), "{}", e.id);
         }
+    }
+
+    #[test]
+    fn splits_generated_on_the_way_go_through_the_cache_too() {
+        let mut b = small_benchmark();
+        let uncached = b.generate(Split::Train, 1, 10).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        b.cache_dir = Some(dir.path().to_path_buf());
+        assert_eq!(b.generate(Split::Train, 1, 10).unwrap(), uncached);
+        // Train seed 1 is kept disjoint from TEST-EASY seed 1, which is kept
+        // disjoint from the canonical train split, which is kept disjoint from
+        // the canonical TEST-EASY: all four are in the cache now, so the next
+        // split that needs one of them reads it instead of planning it again.
+        let mut kept: Vec<String> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .map(|f| f.unwrap().file_name().to_string_lossy().split("-n").next().unwrap().to_string())
+            .collect();
+        kept.sort();
+        assert_eq!(kept, ["easy-seed0", "easy-seed1", "train-seed0", "train-seed1"]);
+        let from_cache = b.generate(Split::Easy, 1, b.easy_episodes).unwrap();
+        b.cache_dir = None;
+        assert_eq!(from_cache, b.generate(Split::Easy, 1, b.easy_episodes).unwrap());
     }
 }
