@@ -20,7 +20,7 @@ use crate::llm::LlmClient;
 use crate::metrics::DEFAULT_SUCCESS_RADIUS;
 use crate::policy::{ExpertPolicy, Policy, RandomPolicy};
 use crate::render::{render_bench, CameraParams};
-use crate::splits::{Benchmark, CANONICAL_SEED};
+use crate::splits::{Benchmark, GenerationProgress, CANONICAL_SEED};
 
 #[derive(Parser, Debug)]
 #[command(
@@ -405,7 +405,17 @@ fn split_episodes(bench: &Benchmark, split: Split, seed: u64, limit: Option<usiz
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
     bar.set_message(split.name());
-    let on_progress = |done: usize, _: usize| bar.set_position(done as u64);
+    // A split kept disjoint from another generates that one first (minutes
+    // for the canonical train split): the bar says so instead of sitting at 0.
+    let on_progress = |p: GenerationProgress| {
+        if (p.split, p.seed) == (split, seed) {
+            bar.set_message(split.name());
+        } else {
+            bar.set_message(format!("{} (seed {}, which {split} is kept disjoint from)", p.split, p.seed));
+        }
+        bar.set_length(p.count as u64);
+        bar.set_position(p.accepted as u64);
+    };
     let mut eps =
         bench.generate_with_progress(split, seed, count, &on_progress).with_context(|| format!("generating split {split}"))?;
     bar.finish_and_clear();

@@ -62,6 +62,20 @@ pub enum SplitError {
     CouldNotFill { split: Split, wanted: usize, got: usize, tried: usize },
 }
 
+/// How far generating a split has come, for a progress bar. While a split's
+/// exclusions are generated first (another seed's TEST-EASY needs the
+/// canonical train split), `split` and `seed` name that other split.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct GenerationProgress {
+    pub split: Split,
+    pub seed: u64,
+    pub accepted: usize,
+    pub count: usize,
+}
+
+/// Called after each batch of candidates.
+pub type ProgressFn<'a> = &'a (dyn Fn(GenerationProgress) + Sync);
+
 /// Maps with their derived data, and the intersection partition.
 pub struct Benchmark {
     pub contexts: Vec<MapContext>,
@@ -184,11 +198,11 @@ impl Benchmark {
 
     /// Generate `count` episodes of `split` with `seed`.
     pub fn generate(&self, split: Split, seed: u64, count: usize) -> Result<Vec<Episode>, SplitError> {
-        self.generate_with_progress(split, seed, count, &|_, _| {})
+        self.generate_with_progress(split, seed, count, &|_| {})
     }
 
-    /// As [`Benchmark::generate`], calling `progress(accepted, count)` after
-    /// each batch. With a [`Benchmark::cache_dir`], the result is kept there
+    /// As [`Benchmark::generate`], calling `progress` after each batch (of
+    /// this split and of the splits generated on the way). With a [`Benchmark::cache_dir`], the result is kept there
     /// and read back next time, after a spot check that it is what this code
     /// would generate.
     pub fn generate_with_progress(
@@ -196,7 +210,7 @@ impl Benchmark {
         split: Split,
         seed: u64,
         count: usize,
-        progress: &(dyn Fn(usize, usize) + Sync),
+        progress: ProgressFn<'_>,
     ) -> Result<Vec<Episode>, SplitError> {
         match &self.cache_dir {
             Some(dir) => self.generate_cached(split, seed, count, dir, progress),
@@ -205,7 +219,7 @@ impl Benchmark {
     }
 
     /// Generate the split itself; the splits it is kept disjoint from come
-    /// through [`Benchmark::generate`], so from the cache when there is one
+    /// through [`Benchmark::generate_with_progress`], so from the cache when there is one
     /// (another seed's TEST-EASY needs the canonical train split, minutes to
     /// plan, and a train split needs its seed's TEST-EASY).
     fn generate_uncached(
@@ -213,16 +227,18 @@ impl Benchmark {
         split: Split,
         seed: u64,
         count: usize,
-        progress: &(dyn Fn(usize, usize) + Sync),
+        progress: ProgressFn<'_>,
     ) -> Result<Vec<Episode>, SplitError> {
         let exclude = match split {
             // Each seed's train split leaves out that seed's TEST-EASY routes.
-            Split::Train => self.generate(Split::Easy, seed, self.easy_episodes)?,
+            Split::Train => self.generate_with_progress(Split::Easy, seed, self.easy_episodes, progress)?,
             // TEST-EASY of another seed is a fresh set of held-out routes for
             // models trained on the canonical train split, which shares its
             // intersections: it leaves that split's routes out too (without
             // this, 23 of seed 1's 100 coincided with training routes).
-            Split::Easy if seed != CANONICAL_SEED => self.generate(Split::Train, CANONICAL_SEED, self.train_episodes)?,
+            Split::Easy if seed != CANONICAL_SEED => {
+                self.generate_with_progress(Split::Train, CANONICAL_SEED, self.train_episodes, progress)?
+            }
             Split::Easy | Split::Hard => Vec::new(),
         };
         self.generate_excluding(split, seed, count, &exclude, progress)
@@ -234,7 +250,7 @@ impl Benchmark {
         seed: u64,
         count: usize,
         exclude: &[Episode],
-        progress: &(dyn Fn(usize, usize) + Sync),
+        progress: ProgressFn<'_>,
     ) -> Result<Vec<Episode>, SplitError> {
         let pool = self.split_intersections(split);
         let max_candidates = count.saturating_mul(20).max(200);
@@ -259,7 +275,7 @@ impl Benchmark {
                     out.push(e);
                 }
             }
-            progress(out.len(), count);
+            progress(GenerationProgress { split, seed, accepted: out.len(), count });
         }
         if out.len() < count {
             return Err(SplitError::CouldNotFill { split, wanted: count, got: out.len(), tried: next });
@@ -293,7 +309,7 @@ impl Benchmark {
         seed: u64,
         count: usize,
         cache_dir: &std::path::Path,
-        progress: &(dyn Fn(usize, usize) + Sync),
+        progress: ProgressFn<'_>,
     ) -> Result<Vec<Episode>, SplitError> {
         let maps: Vec<(String, u64, usize, usize)> =
             self.contexts.iter().map(|c| (c.map.name.clone(), c.map.seed, c.map.buildings.len(), c.map.streets.len())).collect();
@@ -313,7 +329,7 @@ impl Benchmark {
         if let Ok(text) = std::fs::read_to_string(&path) {
             match serde_json::from_str::<Vec<Episode>>(&text) {
                 Ok(eps) if eps.len() == count && self.spot_check(&eps, seed) => {
-                    progress(count, count);
+                    progress(GenerationProgress { split, seed, accepted: count, count });
                     return Ok(eps);
                 }
                 _ => tracing::warn!(path = %path.display(), "split cache is stale or unreadable; regenerating"),
@@ -457,9 +473,9 @@ mod tests {
         // train split either (drawn without that rule, it would).
         let canonical_train = b.generate(Split::Train, CANONICAL_SEED, b.train_episodes).unwrap();
         assert!(!overlapping(&canonical_train, &easy));
-        let unfiltered = b.generate_excluding(Split::Easy, 1, b.easy_episodes, &[], &|_, _| {}).unwrap();
+        let unfiltered = b.generate_excluding(Split::Easy, 1, b.easy_episodes, &[], &|_| {}).unwrap();
         assert!(overlapping(&canonical_train, &unfiltered), "the check above would pass vacuously");
-        assert_eq!(b.generate(Split::Easy, CANONICAL_SEED, b.easy_episodes).unwrap(), b.generate_excluding(Split::Easy, CANONICAL_SEED, b.easy_episodes, &[], &|_, _| {}).unwrap(), "the canonical TEST-EASY is unchanged");
+        assert_eq!(b.generate(Split::Easy, CANONICAL_SEED, b.easy_episodes).unwrap(), b.generate_excluding(Split::Easy, CANONICAL_SEED, b.easy_episodes, &[], &|_| {}).unwrap(), "the canonical TEST-EASY is unchanged");
         // Every demonstration replays to success with SPL 1.
         for e in easy.iter().chain(&hard) {
             let ctx = b.context(&e.map).unwrap();
@@ -487,6 +503,20 @@ mod tests {
         assert_eq!(kept, ["easy-seed0", "easy-seed1", "train-seed0", "train-seed1"]);
         let from_cache = b.generate(Split::Easy, 1, b.easy_episodes).unwrap();
         b.cache_dir = None;
-        assert_eq!(from_cache, b.generate(Split::Easy, 1, b.easy_episodes).unwrap());
+        // Progress names the split being generated: the ones on the way first
+        // (the canonical train split, and before it the canonical TEST-EASY).
+        let seen = std::sync::Mutex::new(Vec::new());
+        let fresh = b
+            .generate_with_progress(Split::Easy, 1, b.easy_episodes, &|p| seen.lock().unwrap().push(p))
+            .unwrap();
+        assert_eq!(from_cache, fresh);
+        let seen = seen.into_inner().unwrap();
+        let named: Vec<(Split, u64)> = seen.iter().map(|p| (p.split, p.seed)).collect();
+        let first_easy = named.iter().position(|&n| n == (Split::Easy, 1)).unwrap();
+        let mut on_the_way = named[..first_easy].to_vec();
+        on_the_way.dedup();
+        assert_eq!(on_the_way, [(Split::Easy, CANONICAL_SEED), (Split::Train, CANONICAL_SEED)]);
+        assert_eq!(seen[first_easy - 1].accepted, b.train_episodes);
+        assert_eq!(seen.last().map(|p| (p.split, p.accepted, p.count)), Some((Split::Easy, b.easy_episodes, b.easy_episodes)));
     }
 }
