@@ -15,6 +15,10 @@
 //! `easy` episode's, so the two are disjoint for every seed. `easy` of a
 //! non-canonical seed also rejects the canonical `train` split's routes, so
 //! it is a further held-out set for models trained on that split.
+//!
+//! Splits are deterministic, so a [`Benchmark::cache_dir`] keeps them between
+//! runs; the splits generated on the way to another (the ones it is kept
+//! disjoint from) are kept there too.
 
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
