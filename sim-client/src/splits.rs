@@ -206,9 +206,9 @@ impl Benchmark {
     }
 
     /// As [`Benchmark::generate`], calling `progress` after each batch (of
-    /// this split and of the splits generated on the way). With a [`Benchmark::cache_dir`], the result is kept there
-    /// and read back next time, after a spot check that it is what this code
-    /// would generate.
+    /// this split and of the splits generated on the way). With a
+    /// [`Benchmark::cache_dir`], the result is kept there and read back next
+    /// time, after a spot check that it is what this code would generate.
     pub fn generate_with_progress(
         &self,
         split: Split,
@@ -223,9 +223,9 @@ impl Benchmark {
     }
 
     /// Generate the split itself; the splits it is kept disjoint from come
-    /// through [`Benchmark::generate_with_progress`], so from the cache when there is one
-    /// (another seed's TEST-EASY needs the canonical train split, minutes to
-    /// plan, and a train split needs its seed's TEST-EASY).
+    /// through [`Benchmark::generate_with_progress`], so from the cache when
+    /// there is one (another seed's TEST-EASY needs the canonical train
+    /// split, minutes to plan, and a train split needs its seed's TEST-EASY).
     fn generate_uncached(
         &self,
         split: Split,
@@ -300,13 +300,13 @@ fn fnv1a(bytes: &[u8]) -> u64 {
 }
 
 impl Benchmark {
-    /// Generate through the split cache in `cache_dir` (the full `train` split
-    /// takes minutes to plan). The file name
-    /// carries a fingerprint of the maps, the sampling and expert settings, the
-    /// split, seed and count; on load, the first and last episodes are
-    /// regenerated from their candidate streams and compared, so a cache written
-    /// by different generator code is detected and replaced rather than used.
-    /// Cache I/O problems never fail generation (they are logged).
+    /// Generate through the split cache in `cache_dir` (the full `train`
+    /// split takes minutes to plan). The file name carries a fingerprint of
+    /// the maps, the sampling and expert settings, the split, seed and count;
+    /// on load, the first and last episodes are regenerated from their
+    /// candidate streams and compared, so a cache written by different
+    /// generator code is detected and replaced rather than used. Cache I/O
+    /// problems never fail generation (they are logged).
     fn generate_cached(
         &self,
         split: Split,
