@@ -133,6 +133,26 @@ pub fn remove_stale_temporaries(dir: &Path) -> Result<()> {
     Ok(())
 }
 
+/// Removes the interrupted temporaries of `path` alone (`.tmp-<name>-<pid>`
+/// beside it, as [`write_file`] and [`write_dir`] name them): its parent may
+/// hold other runs' outputs and their temporaries, e.g. `models/`.
+pub fn remove_stale_temporaries_of(path: &Path) -> Result<()> {
+    let (Ok(parent), Some(name)) = (parent_of(path), path.file_name()) else { return Ok(()) };
+    let prefix = format!("{TMP_PREFIX}{}-", name.to_string_lossy());
+    let Ok(entries) = std::fs::read_dir(&parent) else { return Ok(()) };
+    for entry in entries.flatten() {
+        let entry_name = entry.file_name().to_string_lossy().into_owned();
+        // Only a process id after the prefix: `.tmp-model-ft2000-12` is another path's.
+        let ours = entry_name.strip_prefix(&prefix).is_some_and(|pid| !pid.is_empty() && pid.bytes().all(|b| b.is_ascii_digit()));
+        if ours {
+            let p = entry.path();
+            let r = if p.is_dir() { std::fs::remove_dir_all(&p) } else { std::fs::remove_file(&p) };
+            r.map_err(|e| TrainerError::io(&p, e))?;
+        }
+    }
+    Ok(())
+}
+
 /// SHA-256 of a file's bytes, hex.
 pub fn sha256_file(path: &Path) -> Result<String> {
     use sha2::{Digest, Sha256};
@@ -161,5 +181,18 @@ mod tests {
         assert!(write_dir(&target, |tmp| write_file(&tmp.join("a"), b"x")).is_ok());
         assert_eq!(std::fs::read(target.join("a")).unwrap_or_default(), b"x");
         assert!(write_dir(&target, |_| Ok(())).is_err(), "never overwrites");
+    }
+
+    #[test]
+    fn only_the_paths_own_temporaries_are_removed() {
+        let Ok(dir) = tempfile::tempdir() else { panic!("tempdir") };
+        let make = |name: &str| std::fs::create_dir(dir.path().join(name)).map_err(|e| TrainerError::io(name, e));
+        for name in [".tmp-model-123", ".tmp-model-ft2000-456", ".tmp-model-x", "model-keep"] {
+            assert!(make(name).is_ok(), "{name}");
+        }
+        assert!(remove_stale_temporaries_of(&dir.path().join("model")).is_ok());
+        let mut left: Vec<String> = std::fs::read_dir(dir.path()).map(|d| d.flatten().map(|e| e.file_name().to_string_lossy().into_owned()).collect()).unwrap_or_default();
+        left.sort();
+        assert_eq!(left, [".tmp-model-ft2000-456", ".tmp-model-x", "model-keep"]);
     }
 }

@@ -8,6 +8,7 @@
 //! * [`checkpoint`]: atomic checkpoints with SHA-256 manifests.
 //! * [`init`]: seeded parameter initialisation.
 //! * [`atomic`]: crash-safe file and directory writes.
+//! * [`preflight`]: a run's settings, checked before any stage runs.
 //! * [`existing`]: an `--out` that already holds a model (the same run, or refused).
 //! * [`report`]: JSONL log and loss-curve PNG.
 //! * [`settings_diff`]: which settings differ between two records, with both values.
@@ -26,6 +27,7 @@ pub mod existing;
 pub mod init;
 pub mod optim;
 pub mod pipeline;
+pub mod preflight;
 pub mod progress;
 pub mod report;
 pub mod settings_diff;

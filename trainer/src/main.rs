@@ -33,13 +33,16 @@ struct Args {
     /// are fitted on --data alone.
     #[arg(long, value_name = "DIR")]
     extra_data: Vec<PathBuf>,
-    /// Model preset: tiny (tests), small (bundled default, CPU-sized), paper.
+    /// Model preset: tiny (tests), small (bundled default, CPU-sized), paper
+    /// (refused for now: its LTX-Video codec cannot be fitted by this
+    /// trainer yet; `worldfly-model params --preset paper` sizes it).
     #[arg(long, default_value = "small", value_parser = ["tiny", "small", "paper"])]
     preset: String,
     /// worldfly (full), no-coupling (the paper's "w/o DB"), action-only (Pi-0-UAV-like).
     #[arg(long, default_value = "worldfly", value_parser = ["worldfly", "no-coupling", "action-only"])]
     variant: String,
-    /// Model directory to write (must not exist yet; written atomically at the end).
+    /// Model directory to write (must not exist yet, checked before any
+    /// stage; written atomically at the end).
     #[arg(long)]
     out: PathBuf,
     /// Stage outputs, latent caches, checkpoints and the log [default: <out>.work].
@@ -54,7 +57,7 @@ struct Args {
     /// Peak learning rate [preset: tiny 3e-3, small 5e-4, paper 3e-5].
     #[arg(long)]
     lr: Option<f64>,
-    /// Linear warm-up steps [preset: tiny 4, small 30, paper 1000].
+    /// Linear warm-up steps, at most --steps [preset: tiny 4, small 30, paper 1000].
     #[arg(long)]
     warmup_steps: Option<u64>,
     /// Floor of the cosine decay, as a fraction of the peak lr.
@@ -109,7 +112,7 @@ struct Args {
     /// Euler steps used when sampling plans for validation.
     #[arg(long, default_value_t = 10)]
     val_denoise_steps: usize,
-    /// Fraction of training episodes held out for the held-out flow loss.
+    /// Fraction of training episodes held out for the held-out flow loss, in [0, 1).
     #[arg(long, default_value_t = 0.05)]
     holdout_fraction: f64,
     /// Plain progress lines (one per tenth of each stage, on stderr) instead of

@@ -45,6 +45,7 @@ use crate::settings_diff::differing_fields;
 use crate::init::seeded_var_builder;
 use crate::optim::{clip_grad_norm, AdamW, AdamWConfig, LrSchedule};
 use crate::report::{self, LogEntry};
+use crate::preflight;
 use crate::progress::StageProgress;
 use crate::validation;
 
@@ -178,6 +179,13 @@ pub struct RunConfig {
     pub progress: bool,
 }
 
+impl RunConfig {
+    /// Stage (d)'s learning-rate schedule.
+    pub fn schedule(&self) -> LrSchedule {
+        LrSchedule { peak_lr: self.lr, warmup_steps: self.warmup_steps, total_steps: self.steps, min_lr_ratio: self.min_lr_ratio }
+    }
+}
+
 /// `state.json` of a checkpoint: with the weights and moments, everything
 /// needed to continue exactly.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -229,6 +237,10 @@ pub struct TrainState {
     /// fresh seeded weights, as every checkpoint before 20 Dec).
     #[serde(default)]
     pub init_from_sha256: Option<String>,
+    /// `--holdout-fraction` of the run, which decides the training samples
+    /// (None in checkpoints before 22 Dec; their data cursor is still checked).
+    #[serde(default)]
+    pub holdout_fraction: Option<f64>,
 }
 
 fn default_lambda_action() -> f64 {
@@ -434,6 +446,7 @@ pub fn model_config(preset: &str, variant: Variant) -> Result<WorldFlyConfig> {
 
 /// Runs every stage. See the module docs.
 pub fn run(rc: &RunConfig, device: &Device) -> Result<RunSummary> {
+    preflight::check(rc)?;
     let mut cfg = model_config(&rc.preset, rc.variant)?;
     if let Some(lambda) = rc.lambda_action {
         cfg.lambda_action = lambda;
@@ -473,6 +486,8 @@ pub fn run(rc: &RunConfig, device: &Device) -> Result<RunSummary> {
     if !rc.export_checkpoint {
         // Not when exporting: a trainer may be writing a checkpoint right now.
         atomic::remove_stale_temporaries(&rc.work_dir)?;
+        atomic::remove_stale_temporaries(&rc.work_dir.join("latents"))?;
+        atomic::remove_stale_temporaries_of(&rc.out)?;
     }
     let train_ds = Dataset::load(&rc.data)?;
     tracing::info!(episodes = train_ds.episodes.len(), frames = train_ds.total_frames, "training data");
@@ -494,6 +509,13 @@ pub fn run(rc: &RunConfig, device: &Device) -> Result<RunSummary> {
     // (b) VAE.
     let vae_dir = rc.work_dir.join("vae");
     if !vae_dir.join(mckpt::VAE_WEIGHTS).is_file() {
+        if vae_dir.exists() {
+            // fit_vae writes the directory whole, so it would fit for minutes and then refuse.
+            return Err(TrainerError::artefact(
+                &vae_dir,
+                format!("exists but holds no {} (an interrupted copy?): remove it to fit the VAE again, or copy a VAE's {} and report.json into it", mckpt::VAE_WEIGHTS, mckpt::VAE_WEIGHTS),
+            ));
+        }
         fit_vae(rc, &vae_cfg, &train_ds, &vae_dir, device)?;
     }
     let vae_file = vae_dir.join(mckpt::VAE_WEIGHTS);
@@ -702,8 +724,7 @@ fn train_policy(
     init: Option<(PathBuf, String)>,
     device: &Device,
 ) -> Result<(Option<(Policy, Vec<LogEntry>)>, RunSummary)> {
-    let schedule = LrSchedule { peak_lr: rc.lr, warmup_steps: rc.warmup_steps, total_steps: rc.steps, min_lr_ratio: rc.min_lr_ratio };
-    schedule.validate()?;
+    let schedule = rc.schedule();
     let adamw = AdamWConfig { weight_decay: rc.weight_decay, ..AdamWConfig::default() };
     let policy = Policy::new(cfg, device, rc.seed)?;
     let init_sha = init.as_ref().map(|(_, sha)| sha.clone());
@@ -724,8 +745,15 @@ fn train_policy(
             expect("batch_size", state.batch_size == rc.batch_size, format!("--batch-size {}", state.batch_size))?;
             expect("steps/lr/warmup", state.schedule == schedule, format!("schedule {:?}", state.schedule))?;
             expect("seed", state.seed == rc.seed, format!("--seed {}", state.seed))?;
+            expect("clip_norm", state.clip_norm == rc.clip_norm, format!("--clip-norm {}", state.clip_norm))?;
+            expect("weight_decay", state.adamw == adamw, format!("--weight-decay {}", state.adamw.weight_decay))?;
+            if let Some(h) = state.holdout_fraction {
+                expect("holdout_fraction", h == rc.holdout_fraction, format!("--holdout-fraction {h}"))?;
+            }
             expect("variant", state.variant == rc.variant && state.preset == rc.preset, format!("--preset {} --variant {}", state.preset, state.variant))?;
             expect("data", state.dataset_fingerprint == train.ds.fingerprint, "another dataset (--data and every --extra-data, in order)".into())?;
+            // Same data and batch size but another number of training samples: another holdout.
+            expect("holdout_fraction", state.data_cursor == sampler.cursor(state.step), format!("another number of training samples (data cursor {:?}; --holdout-fraction decides how many episodes are held out)", state.data_cursor))?;
             expect("vae", state.vae_sha256 == vae_sha, format!("another VAE (sha256 {})", state.vae_sha256))?;
             expect("lambda_action", state.lambda_action == cfg.lambda_action, format!("--lambda-action {}", state.lambda_action))?;
             expect("tau_sampling", state.tau_sampling == cfg.tau_sampling, format!("tau sampling {:?}", state.tau_sampling))?;
@@ -747,6 +775,10 @@ fn train_policy(
                 eprintln!("[d] exporting {} (step {start} of {})", dir.display(), rc.steps);
                 // Read, never truncate: the run may still be appending to it.
                 let log: Vec<LogEntry> = report::read_log(&log_path)?.into_iter().filter(|e| e.step <= start).collect();
+                if log.is_empty() {
+                    // Before validation, which would run for nothing: the model directory needs the loss curve.
+                    return Err(TrainerError::artefact(&log_path, format!("holds no logged step up to the checkpoint's step {start}, so there is no loss curve to export")));
+                }
                 let summary = RunSummary {
                     step: start,
                     halted: false,
@@ -804,6 +836,7 @@ fn train_policy(
             odometry_conditioning: cfg.odometry_conditioning,
             odometry_leg: cfg.odometry_leg,
             init_from_sha256: init_sha.clone(),
+            holdout_fraction: Some(rc.holdout_fraction),
         };
         checkpoint::write(&ckpt_root, step, rc.keep_checkpoints, |d| {
             mckpt::save_varmaps(&d.join("model.safetensors"), &[&policy.varmap])?;
@@ -847,7 +880,9 @@ fn train_policy(
         window_samples += picks.len();
         first_loss.get_or_insert(l.total);
         ema = Some(ema.map_or(l.total, |e| 0.95 * e + 0.05 * l.total));
-        if done % rc.log_every.max(1) == 0 || done == rc.steps {
+        // Step 1 always: the run's first loss is in the log, so a resumed run
+        // reports the same first_loss as an uninterrupted one.
+        if done == 1 || done % rc.log_every.max(1) == 0 || done == rc.steps {
             let rate = window_samples as f64 / window_t.elapsed().as_secs_f64().max(1e-9);
             last_rate = Some(rate);
             let entry = LogEntry { step: done, loss: l.total, loss_world: l.world, loss_action: l.action, lr, grad_norm, samples_per_s: rate, elapsed_s: t0.elapsed().as_secs_f64() };

@@ -205,6 +205,105 @@ fn lambda_action_weights_the_loss_and_is_checked_on_resume() {
     assert_eq!(cfg["lambda_action"], 3.0);
 }
 
+/// Every setting that needs no stage output is judged before the first
+/// stage: a bad one found later cost the tokenizer, the VAE fit and the
+/// latent cache (or, for --out, the whole run).
+#[test]
+fn bad_settings_are_refused_before_any_stage() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let data = tmp.path().join("data");
+    common::make_dataset(&data, 3, 5);
+    let t = tmp.path();
+    refused_before_any_stage(t, &data, |r| r.steps = 0, "steps");
+    refused_before_any_stage(t, &data, |r| r.lr = 0.0, "lr");
+    refused_before_any_stage(t, &data, |r| r.warmup_steps = r.steps + 1, "warmup_steps");
+    refused_before_any_stage(t, &data, |r| r.batch_size = 0, "batch_size");
+    refused_before_any_stage(t, &data, |r| r.vae_steps = 0, "vae_steps");
+    refused_before_any_stage(t, &data, |r| r.vae_batch_size = 0, "vae_batch_size");
+    refused_before_any_stage(t, &data, |r| r.vae_lr = -1e-3, "vae_lr");
+    refused_before_any_stage(t, &data, |r| r.weight_decay = f64::NAN, "weight_decay");
+    refused_before_any_stage(t, &data, |r| r.clip_norm = -1.0, "clip_norm");
+    refused_before_any_stage(t, &data, |r| r.holdout_fraction = 5.0, "holdout_fraction");
+    refused_before_any_stage(t, &data, |r| r.out = r.work_dir.clone(), "is the work directory too");
+    // An existing --out that is no model directory (the final rename would refuse it after training).
+    refused_before_any_stage(t, &data, |r| std::fs::create_dir_all(&r.out).expect("mkdir out"), "holds no model directory");
+}
+
+/// A `vae/` without its weights is refused at once, not fitted into for
+/// minutes and then refused by the directory write.
+#[test]
+fn a_vae_dir_without_weights_is_refused_before_fitting() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let data = tmp.path().join("data");
+    common::make_dataset(&data, 3, 5);
+    let rc = common::tiny_run(&data, tmp.path(), 4);
+    std::fs::create_dir_all(rc.work_dir.join("vae")).expect("mkdir vae");
+    let err = pipeline::run(&rc, &Device::Cpu).expect_err("an empty vae/ must be refused");
+    assert!(matches!(err, TrainerError::Artefact { .. }) && err.to_string().contains("vae.safetensors"), "{err}");
+    assert!(!rc.work_dir.join("latents").exists(), "no stage after (b) ran");
+}
+
+/// Clipping, weight decay and the holdout shape every update after the
+/// checkpoint too, so a resume with others is refused.
+#[test]
+fn clip_norm_weight_decay_and_holdout_are_checked_on_resume() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let data = tmp.path().join("data");
+    common::make_dataset(&data, 3, 5);
+    let mut rc = common::tiny_run(&data, tmp.path(), 8);
+    rc.vae_steps = 2;
+    rc.halt_after_step = Some(6);
+    pipeline::run(&rc, &Device::Cpu).expect("halted run");
+    let mut resume = rc.clone();
+    resume.halt_after_step = None;
+    resume.resume = true;
+    for (change, expect) in [
+        (&(|r: &mut RunConfig| r.weight_decay = 0.1) as &dyn Fn(&mut RunConfig), "--weight-decay 0.01"),
+        (&|r: &mut RunConfig| r.holdout_fraction = 0.4, "--holdout-fraction 0.2"),
+    ] {
+        let mut other = resume.clone();
+        change(&mut other);
+        let err = pipeline::run(&other, &Device::Cpu).expect_err("another setting must be refused on resume");
+        assert!(matches!(err, TrainerError::Config { .. }) && err.to_string().contains(expect), "{err}");
+    }
+    refused_with_other_setting_then_finished(&rc, |o| o.clip_norm = 0.5, "--clip-norm 1");
+}
+
+/// The first loss a run reports is step 1's, whether it ran through or was
+/// killed and resumed, also when steps are logged every few; and an export
+/// of a checkpoint with no log line is refused before validation.
+#[test]
+fn first_loss_is_the_same_after_a_resume() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let data = tmp.path().join("data");
+    common::make_dataset(&data, 3, 5);
+    let mut reference = common::tiny_run(&data, &tmp.path().join("ref"), 12);
+    reference.vae_steps = 2;
+    reference.log_every = 5;
+    let whole = pipeline::run(&reference, &Device::Cpu).expect("reference run");
+    let mut rc = common::tiny_run(&data, &tmp.path().join("run"), 12);
+    rc.vae_steps = 2;
+    rc.log_every = 5;
+    common::copy_stages(&reference.work_dir, &rc.work_dir);
+    rc.halt_after_step = Some(8);
+    pipeline::run(&rc, &Device::Cpu).expect("halted run");
+    rc.halt_after_step = None;
+    rc.resume = true;
+    let resumed = pipeline::run(&rc, &Device::Cpu).expect("resumed run");
+    assert!(whole.first_loss.is_some());
+    assert_eq!(resumed.first_loss, whole.first_loss);
+    let steps: Vec<u64> = read_log(&rc.work_dir.join("training_log.jsonl")).expect("log").iter().map(|e| e.step).collect();
+    assert_eq!(steps, [1, 5, 10, 12]);
+
+    std::fs::remove_file(rc.work_dir.join("training_log.jsonl")).expect("rm log");
+    let mut export = rc.clone();
+    export.export_checkpoint = true;
+    export.out = tmp.path().join("export");
+    let err = pipeline::run(&export, &Device::Cpu).expect_err("nothing logged to plot");
+    assert!(err.to_string().contains("training_log.jsonl"), "{err}");
+    assert!(!export.out.exists());
+}
+
 /// A run with `bad` applied is refused, its error naming `field`, before
 /// any stage builds anything.
 fn refused_before_any_stage(tmp: &Path, data: &Path, bad: impl Fn(&mut RunConfig), field: &str) {
