@@ -494,6 +494,9 @@ pub fn run(rc: &RunConfig, device: &Device) -> Result<RunSummary> {
 
     // (a) Tokenizer.
     let tok_path = rc.work_dir.join(mckpt::TOKENIZER_FILE);
+    // Whether this run made stages (a) and (b) or found them in the work dir
+    // (then --tokenizer and --vae-* did not apply): trainer.json says which.
+    let tokenizer_trained = !tok_path.is_file();
     let tokenizer = if tok_path.is_file() {
         InstructionTokenizer::from_file(&tok_path)?
     } else {
@@ -508,7 +511,8 @@ pub fn run(rc: &RunConfig, device: &Device) -> Result<RunSummary> {
 
     // (b) VAE.
     let vae_dir = rc.work_dir.join("vae");
-    if !vae_dir.join(mckpt::VAE_WEIGHTS).is_file() {
+    let vae_fitted = !vae_dir.join(mckpt::VAE_WEIGHTS).is_file();
+    if vae_fitted {
         if vae_dir.exists() {
             // fit_vae writes the directory whole, so it would fit for minutes and then refuse.
             return Err(TrainerError::artefact(
@@ -592,7 +596,16 @@ pub fn run(rc: &RunConfig, device: &Device) -> Result<RunSummary> {
         atomic::write_json(&tmp.join("validation.json"), &validation)?;
         let mut record = rc.clone();
         record.progress = false;
-        atomic::write_json(&tmp.join(existing::RECORD_FILE), &serde_json::json!({"run": record, "summary": {"steps": out.step, "first_loss": out.first_loss, "last_loss": out.last_loss, "samples_per_s": out.samples_per_s}}))
+        let stages = serde_json::json!({
+            "tokenizer_trained_by_this_run": tokenizer_trained,
+            "tokenizer_sha256": atomic::sha256_file(&tok_path)?,
+            "vae_fitted_by_this_run": vae_fitted,
+            "vae_sha256": vae_sha,
+        });
+        atomic::write_json(
+            &tmp.join(existing::RECORD_FILE),
+            &serde_json::json!({"run": record, "stages": stages, "summary": {"steps": out.step, "first_loss": out.first_loss, "last_loss": out.last_loss, "samples_per_s": out.samples_per_s}}),
+        )
     })?;
     out.model_dir = Some(rc.out.clone());
     out.validation = Some(validation);

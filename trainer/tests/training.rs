@@ -48,6 +48,13 @@ fn short_run_lowers_the_loss_and_writes_a_complete_model_dir() {
     assert!(easy["imagined_psnr_db"].as_f64().is_some_and(|p| p > 0.0), "{v}");
     assert!(v["sets"]["train-holdout"]["flow_loss"].as_f64().is_some(), "{v}");
     assert!(v["vae"]["reconstruction_psnr_db"].as_f64().is_some(), "{v}");
+    // trainer.json says this run made the tokenizer and the VAE it shipped.
+    let record: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("trainer.json")).expect("read")).expect("json");
+    let stages = &record["stages"];
+    assert_eq!((stages["tokenizer_trained_by_this_run"].as_bool(), stages["vae_fitted_by_this_run"].as_bool()), (Some(true), Some(true)), "{record}");
+    let sha = |f: &str| worldfly_trainer::atomic::sha256_file(&out.join(f)).expect("sha");
+    assert_eq!(stages["vae_sha256"], sha("vae.safetensors").as_str());
+    assert_eq!(stages["tokenizer_sha256"], sha("tokenizer.json").as_str());
     // The loss curve is a real PNG.
     let img = image::open(out.join("loss_curve.png")).expect("png");
     assert_eq!((img.width(), img.height()), (960, 600));
@@ -292,6 +299,10 @@ fn first_loss_is_the_same_after_a_resume() {
     let resumed = pipeline::run(&rc, &Device::Cpu).expect("resumed run");
     assert!(whole.first_loss.is_some());
     assert_eq!(resumed.first_loss, whole.first_loss);
+    // Its stages were copied in, and trainer.json says so.
+    let record: serde_json::Value = serde_json::from_slice(&std::fs::read(rc.out.join("trainer.json")).expect("read")).expect("json");
+    assert_eq!(record["stages"]["tokenizer_trained_by_this_run"], false, "{record}");
+    assert_eq!(record["stages"]["vae_fitted_by_this_run"], false, "{record}");
     let steps: Vec<u64> = read_log(&rc.work_dir.join("training_log.jsonl")).expect("log").iter().map(|e| e.step).collect();
     assert_eq!(steps, [1, 5, 10, 12]);
 
