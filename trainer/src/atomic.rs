@@ -122,9 +122,15 @@ fn make_world_readable(path: &Path) -> Result<()> {
 
 /// Removes interrupted temporaries (names starting with [`TMP_PREFIX`]) in `dir`.
 pub fn remove_stale_temporaries(dir: &Path) -> Result<()> {
+    remove_entries_named(dir, |name| name.starts_with(TMP_PREFIX))
+}
+
+/// Removes every file or directory in `dir` whose name passes `doomed`
+/// (nothing when `dir` cannot be read).
+fn remove_entries_named(dir: &Path, doomed: impl Fn(&str) -> bool) -> Result<()> {
     let Ok(entries) = std::fs::read_dir(dir) else { return Ok(()) };
     for entry in entries.flatten() {
-        if entry.file_name().to_string_lossy().starts_with(TMP_PREFIX) {
+        if doomed(&entry.file_name().to_string_lossy()) {
             let p = entry.path();
             let r = if p.is_dir() { std::fs::remove_dir_all(&p) } else { std::fs::remove_file(&p) };
             r.map_err(|e| TrainerError::io(&p, e))?;
@@ -139,18 +145,8 @@ pub fn remove_stale_temporaries(dir: &Path) -> Result<()> {
 pub fn remove_stale_temporaries_of(path: &Path) -> Result<()> {
     let (Ok(parent), Some(name)) = (parent_of(path), path.file_name()) else { return Ok(()) };
     let prefix = format!("{TMP_PREFIX}{}-", name.to_string_lossy());
-    let Ok(entries) = std::fs::read_dir(&parent) else { return Ok(()) };
-    for entry in entries.flatten() {
-        let entry_name = entry.file_name().to_string_lossy().into_owned();
-        // Only a process id after the prefix: `.tmp-model-ft2000-12` is another path's.
-        let ours = entry_name.strip_prefix(&prefix).is_some_and(|pid| !pid.is_empty() && pid.bytes().all(|b| b.is_ascii_digit()));
-        if ours {
-            let p = entry.path();
-            let r = if p.is_dir() { std::fs::remove_dir_all(&p) } else { std::fs::remove_file(&p) };
-            r.map_err(|e| TrainerError::io(&p, e))?;
-        }
-    }
-    Ok(())
+    // Only a process id after the prefix: `.tmp-model-ft2000-12` is another path's.
+    remove_entries_named(&parent, |entry| entry.strip_prefix(&prefix).is_some_and(|pid| !pid.is_empty() && pid.bytes().all(|b| b.is_ascii_digit())))
 }
 
 /// SHA-256 of a file's bytes, hex.
