@@ -32,7 +32,7 @@ services:
     stop_grace_period: 40s
     restart: unless-stopped
     # GPU (with deploy/Dockerfile.cuda and the NVIDIA container toolkit):
-    # environment: { WORLDFLY_DEVICE: "cuda:0", WORLDFLY_DTYPE: bf16 }
+    # environment: { WORLDFLY_DEVICE: "cuda:0" }
     # deploy:
     #   resources:
     #     reservations:

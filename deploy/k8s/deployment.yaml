@@ -52,7 +52,7 @@ spec:
             - name: WORLDFLY_DEVICE
               value: "cuda:0"
             - name: WORLDFLY_DTYPE
-              value: "bf16"
+              value: "f32"
             - name: WORLDFLY_DRAIN_TIMEOUT
               value: "30"
             # NOT_SERVING this long before new calls are refused.

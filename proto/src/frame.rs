@@ -63,7 +63,10 @@ pub fn decode_frame(frame: &Frame, field: &str, max_side: u32) -> Result<RgbImag
             let mut limits = image::Limits::default();
             limits.max_image_width = Some(max_side);
             limits.max_image_height = Some(max_side);
-            limits.max_alloc = Some(u64::from(max_side) * u64::from(max_side) * 4 + (1 << 20));
+            // Room for the largest colour type a PNG may carry (16-bit RGBA,
+            // 8 bytes a pixel) at the largest accepted size, so that every
+            // colour type is accepted up to `max_side` as the proto says.
+            limits.max_alloc = Some(u64::from(max_side) * u64::from(max_side) * 8 + (1 << 20));
             reader.limits(limits);
             let decoded = reader.decode().map_err(|e| err(field, "data", format!("undecodable {name}: {e}")))?;
             if decoded.width() != w || decoded.height() != h {
@@ -139,5 +142,20 @@ mod tests {
         assert_eq!(field_of(decode_frame(&garbage, "frames[0]", 64)), "frames[0].data");
         let jpeg_garbage = Frame { encoding: FrameEncoding::Jpeg as i32, ..frame };
         assert_eq!(field_of(decode_frame(&jpeg_garbage, "frames[0]", 64)), "frames[0].data");
+    }
+
+    #[test]
+    fn a_16_bit_rgba_png_is_accepted_up_to_the_largest_side() {
+        // 600 x 600 x 8 bytes needs more than 4 bytes a pixel plus 1 MiB.
+        let side = 600;
+        let img = image::ImageBuffer::<image::Rgba<u16>, Vec<u16>>::from_fn(side, side, |x, y| {
+            image::Rgba([(x * 100) as u16, (y * 100) as u16, 4096, u16::MAX])
+        });
+        let mut png = Vec::new();
+        img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png).unwrap();
+        let frame = Frame { width: side, height: side, encoding: FrameEncoding::Png as i32, data: png };
+        let rgb = decode_frame(&frame, "frames[0]", side).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(rgb.dimensions(), (side, side));
+        assert_eq!(rgb.get_pixel(1, 0).0, [0, 0, 16], "16-bit channels scaled to 8 bits (4096 / 257 = 16)");
     }
 }

@@ -29,13 +29,16 @@ pub struct ServerArgs {
     /// `cpu` or `cuda:N` (CUDA needs a build with `--features cuda`).
     #[arg(long, env = "WORLDFLY_DEVICE", default_value = "cpu")]
     pub device: String,
-    /// Weights dtype: f32 (CPU default), bf16 or f16 (GPU).
+    /// Weights dtype. Only f32 in this build (bf16 / f16 weights are not
+    /// wired yet); any other value is refused at start-up.
     #[arg(long, env = "WORLDFLY_DTYPE", default_value = "f32")]
     pub dtype: String,
-    /// Default Euler steps when a request gives none (default: the model config's).
+    /// Default Euler steps when a request gives none (default: the model
+    /// config's, capped at --max-denoising-steps); 1..=--max-denoising-steps.
     #[arg(long, env = "WORLDFLY_DENOISING_STEPS")]
     pub denoising_steps: Option<u32>,
-    /// Largest accepted per-request denoising step count.
+    /// Largest accepted per-request denoising step count, 1..=1000 (the
+    /// model's own cap).
     #[arg(long, env = "WORLDFLY_MAX_DENOISING_STEPS", default_value_t = 200)]
     pub max_denoising_steps: u32,
     /// Action temperature of the sampler: the standard deviation of the action
@@ -103,11 +106,94 @@ pub struct ServerArgs {
     pub no_warmup: bool,
 }
 
+/// Longest accepted `--drain-timeout` / `--shutdown-grace`, seconds: an hour
+/// is far beyond any orchestrator's termination grace period, and it keeps
+/// the value a valid `Duration` (`inf` would panic converting).
+pub const MAX_SHUTDOWN_SECONDS: f64 = 3600.0;
+
 impl ServerArgs {
+    /// Refuse flag values the server cannot run with, naming the flag, before
+    /// anything is bound or loaded: a value found wrong only by the model
+    /// loader would surface after `listening on ...` was printed, so a
+    /// script or an orchestrator would first see a live server that then
+    /// exits.
+    pub fn check(&self) -> anyhow::Result<()> {
+        use anyhow::bail;
+        if self.dtype != "f32" {
+            bail!("--dtype {}: this build runs f32 only (bf16/f16 weights are not wired yet)", self.dtype);
+        }
+        crate::engine::device_ordinal(&self.device)?;
+        let at_least_one: [(&str, usize); 5] = [
+            ("--max-batch-size", self.max_batch_size),
+            ("--max-queue", self.max_queue),
+            ("--max-message-mib", self.max_message_mib),
+            ("--max-frame-side", self.max_frame_side as usize),
+            ("--max-instruction-bytes", self.max_instruction_bytes),
+        ];
+        for (flag, value) in at_least_one {
+            if value == 0 {
+                bail!("{flag} 0: must be at least 1");
+            }
+        }
+        let cap = worldfly_model::plan::MAX_DENOISING_STEPS as u32;
+        if self.max_denoising_steps == 0 || self.max_denoising_steps > cap {
+            bail!("--max-denoising-steps {}: must be in 1..={cap} (the model's own limit)", self.max_denoising_steps);
+        }
+        if let Some(steps) = self.denoising_steps {
+            if steps == 0 || steps > self.max_denoising_steps {
+                bail!("--denoising-steps {steps}: must be in 1..={} (--max-denoising-steps)", self.max_denoising_steps);
+            }
+        }
+        for (flag, seconds) in [("--drain-timeout", self.drain_timeout), ("--shutdown-grace", self.shutdown_grace)] {
+            if !(0.0..=MAX_SHUTDOWN_SECONDS).contains(&seconds) {
+                bail!("{flag} {seconds}: must be a number of seconds in 0..={MAX_SHUTDOWN_SECONDS}");
+            }
+        }
+        Ok(())
+    }
+
     /// Arguments with every default, for a model directory (tests, benches).
     pub fn for_model(model: impl Into<PathBuf>) -> Self {
         let mut args = ServerArgs::parse_from(["worldfly-server"]);
         args.model = model.into();
         args
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Each bad value is refused by `check`, naming its flag.
+    #[test]
+    fn bad_flag_values_are_refused_naming_the_flag() {
+        assert!(ServerArgs::for_model("m").check().is_ok(), "the defaults pass");
+        let cases: Vec<(&str, Box<dyn Fn(&mut ServerArgs)>)> = vec![
+            ("--dtype bf16", Box::new(|a| a.dtype = "bf16".into())),
+            ("--device gpu", Box::new(|a| a.device = "gpu".into())),
+            ("--device cuda:x", Box::new(|a| a.device = "cuda:x".into())),
+            ("--max-batch-size 0", Box::new(|a| a.max_batch_size = 0)),
+            ("--max-queue 0", Box::new(|a| a.max_queue = 0)),
+            ("--max-message-mib 0", Box::new(|a| a.max_message_mib = 0)),
+            ("--max-frame-side 0", Box::new(|a| a.max_frame_side = 0)),
+            ("--max-instruction-bytes 0", Box::new(|a| a.max_instruction_bytes = 0)),
+            ("--max-denoising-steps 0", Box::new(|a| a.max_denoising_steps = 0)),
+            ("--max-denoising-steps 5000", Box::new(|a| a.max_denoising_steps = 5000)),
+            ("--denoising-steps 0", Box::new(|a| a.denoising_steps = Some(0))),
+            ("--denoising-steps 500", Box::new(|a| a.denoising_steps = Some(500))),
+            ("--drain-timeout inf", Box::new(|a| a.drain_timeout = f64::INFINITY)),
+            ("--drain-timeout NaN", Box::new(|a| a.drain_timeout = f64::NAN)),
+            ("--shutdown-grace -1", Box::new(|a| a.shutdown_grace = -1.0)),
+        ];
+        for (flag, set) in cases {
+            let mut args = ServerArgs::for_model("m");
+            set(&mut args);
+            let e = args.check().expect_err(flag).to_string();
+            assert!(e.starts_with(flag), "{flag}: {e}");
+        }
+        let mut args = ServerArgs::for_model("m");
+        args.denoising_steps = Some(200);
+        args.drain_timeout = MAX_SHUTDOWN_SECONDS;
+        assert!(args.check().is_ok(), "the limits themselves are accepted");
     }
 }

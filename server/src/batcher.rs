@@ -73,6 +73,71 @@ struct Pending {
     reply: oneshot::Sender<Reply>,
 }
 
+/// Why a queued job is not computed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum DropReason {
+    /// Its deadline passed (the client gets DEADLINE_EXCEEDED if it still listens).
+    Deadline,
+    /// The client cancelled or disconnected.
+    ClientGone,
+}
+
+impl DropReason {
+    fn label(self) -> &'static str {
+        match self {
+            DropReason::Deadline => "deadline",
+            DropReason::ClientGone => "client_gone",
+        }
+    }
+}
+
+impl Pending {
+    /// Whether this job should be dropped at `now` rather than computed. The
+    /// deadline is tested first: the service's own timer fires at the same
+    /// deadline and drops the receiver, so testing `is_closed` first would
+    /// count nearly every expired job as `client_gone`.
+    fn drop_reason(&self, now: Instant) -> Option<DropReason> {
+        if self.deadline.is_some_and(|d| now >= d) {
+            Some(DropReason::Deadline)
+        } else if self.reply.is_closed() {
+            Some(DropReason::ClientGone)
+        } else {
+            None
+        }
+    }
+
+    /// Drop this job: count it, and tell a client still listening why.
+    fn drop_for(self, reason: DropReason, now: Instant) {
+        metrics::counter!("worldfly_dropped_total", "reason" => reason.label()).increment(1);
+        if reason == DropReason::Deadline {
+            let waited_ms = ms(now - self.enqueued);
+            let _ = self.reply.send(Reply {
+                result: Err(PlanError::DeadlineExceeded { waited_ms }),
+                queue_ms: waited_ms,
+                batch_size: 0,
+                batch_compute_ms: 0.0,
+            });
+        }
+    }
+}
+
+/// Remove the jobs of `queue` that would be dropped at `now`, so that they
+/// neither hold queue slots (a full queue of abandoned jobs would refuse
+/// every retry) nor count as company for a batch.
+fn purge_dead(queue: &mut VecDeque<Pending>, now: Instant) {
+    if queue.iter().all(|p| p.drop_reason(now).is_none()) {
+        return;
+    }
+    let mut live = VecDeque::with_capacity(queue.len());
+    for p in queue.drain(..) {
+        match p.drop_reason(now) {
+            Some(reason) => p.drop_for(reason, now),
+            None => live.push_back(p),
+        }
+    }
+    *queue = live;
+}
+
 struct State {
     queue: VecDeque<Pending>,
     closed: bool,
@@ -132,6 +197,9 @@ impl Batcher {
             return Err(PlanError::Unavailable("server is shutting down".into()));
         }
         if state.queue.len() >= self.shared.config.max_queue {
+            purge_dead(&mut state.queue, Instant::now());
+        }
+        if state.queue.len() >= self.shared.config.max_queue {
             return Err(PlanError::QueueFull { capacity: self.shared.config.max_queue });
         }
         state.queue.push_back(Pending { job, enqueued: Instant::now(), deadline, reply: tx });
@@ -165,6 +233,10 @@ fn next_batch(shared: &Shared) -> Option<Vec<Pending>> {
             let steps = first.job.denoising_steps;
             let wait_until = first.enqueued + config.batch_wait;
             loop {
+                purge_dead(&mut state.queue, Instant::now());
+                if state.queue.is_empty() {
+                    break;
+                }
                 let company = state.queue.iter().filter(|p| p.job.denoising_steps == steps).count();
                 let now = Instant::now();
                 if company >= config.max_batch_size || state.closed || now >= wait_until {
@@ -201,23 +273,11 @@ fn run_worker<B: Backend>(shared: Arc<Shared>, mut backend: B) {
         let started = Instant::now();
         let mut live = Vec::with_capacity(batch.len());
         for p in batch {
-            if p.reply.is_closed() {
-                // The client cancelled or disconnected: don't spend compute on it.
-                metrics::counter!("worldfly_dropped_total", "reason" => "client_gone").increment(1);
-                continue;
+            // Don't spend compute on a job nobody waits for or that is late.
+            match p.drop_reason(started) {
+                Some(reason) => p.drop_for(reason, started),
+                None => live.push(p),
             }
-            if p.deadline.is_some_and(|d| started >= d) {
-                metrics::counter!("worldfly_dropped_total", "reason" => "deadline").increment(1);
-                let waited_ms = ms(started - p.enqueued);
-                let _ = p.reply.send(Reply {
-                    result: Err(PlanError::DeadlineExceeded { waited_ms }),
-                    queue_ms: waited_ms,
-                    batch_size: 0,
-                    batch_compute_ms: 0.0,
-                });
-                continue;
-            }
-            live.push(p);
         }
         if live.is_empty() {
             continue;
@@ -381,6 +441,37 @@ mod tests {
         kept.await.unwrap().result.unwrap();
         assert_eq!(batches.recv().unwrap(), vec![0]);
         assert_eq!(batches.recv().unwrap(), vec![3], "jobs 1 and 2 never reached the model");
+    }
+
+    #[test]
+    fn a_late_job_counts_as_late_even_when_its_client_already_left() {
+        let (reply, rx) = oneshot::channel();
+        let now = Instant::now();
+        let p = Pending { job: job(1, 1), enqueued: now, deadline: Some(now), reply };
+        drop(rx); // the service's timer fired at the deadline and dropped the receiver
+        assert_eq!(p.drop_reason(now), Some(DropReason::Deadline));
+        let (reply, rx) = oneshot::channel();
+        let p = Pending { job: job(2, 1), enqueued: now, deadline: Some(now + Duration::from_secs(60)), reply };
+        drop(rx);
+        assert_eq!(p.drop_reason(now), Some(DropReason::ClientGone));
+    }
+
+    #[tokio::test]
+    async fn abandoned_and_late_jobs_free_their_queue_slots() {
+        let (b, batches) = start(1, 1, 0, 300);
+        let busy = b.submit(job(0, 1), None).unwrap();
+        tokio::time::sleep(Duration::from_millis(50)).await; // the worker took job 0
+        drop(b.submit(job(1, 1), None).unwrap()); // its client went away
+        // All while job 0 computes (300 ms): each submit finds the queue full
+        // of a job that will never be computed, which makes room.
+        let late = b.submit(job(2, 1), Some(Instant::now())).unwrap_or_else(|e| panic!("job 2: {e}"));
+        let kept = b.submit(job(3, 1), None).unwrap_or_else(|e| panic!("job 3: {e}"));
+        assert_eq!(b.submit(job(4, 1), None).unwrap_err(), PlanError::QueueFull { capacity: 1 }, "a live job holds the slot");
+        assert!(matches!(late.await.unwrap().result, Err(PlanError::DeadlineExceeded { .. })));
+        busy.await.unwrap().result.unwrap();
+        kept.await.unwrap().result.unwrap();
+        assert_eq!(batches.recv().unwrap(), vec![0]);
+        assert_eq!(batches.recv().unwrap(), vec![3]);
     }
 
     #[tokio::test]

@@ -112,10 +112,14 @@ impl ModelSummary {
             model_height: self.image_height as u32,
             odometry_required: self.odometry_conditioning,
             odometry_leg_required: self.odometry_leg,
+            supports_future_frames: self.supports_future_frames,
         }
     }
 
     fn default_steps(&self, args: &ServerArgs) -> u32 {
+        // An explicit --denoising-steps is within range (`ServerArgs::check`);
+        // the model config's default is capped rather than refused, so a
+        // server started with a small --max-denoising-steps still serves it.
         args.denoising_steps.unwrap_or(self.default_denoising_steps as u32).min(args.max_denoising_steps)
     }
 }
@@ -142,10 +146,13 @@ pub fn model_workers(args: &ServerArgs) -> usize {
     (cores / per_worker.max(1)).max(1)
 }
 
-/// Parse `--device`.
-pub fn parse_device(spec: &str) -> anyhow::Result<Device> {
+/// Check `--device`'s syntax: `None` for the CPU, `Some(N)` for `cuda:N`
+/// (`cuda` alone is `cuda:0`). A CUDA device in a build without the `cuda`
+/// feature is refused here too, so that [`ServerArgs::check`] catches it
+/// before the server binds.
+pub fn device_ordinal(spec: &str) -> anyhow::Result<Option<usize>> {
     match spec {
-        "cpu" => Ok(Device::Cpu),
+        "cpu" => Ok(None),
         s if s.starts_with("cuda") => {
             let ordinal: usize = match s.strip_prefix("cuda:") {
                 Some(n) => n.parse().with_context(|| format!("--device {s}: expected cuda:N"))?,
@@ -155,21 +162,25 @@ pub fn parse_device(spec: &str) -> anyhow::Result<Device> {
             if !cfg!(feature = "cuda") {
                 bail!("--device {s}: this binary was built without CUDA; rebuild with `--features cuda`");
             }
-            Device::new_cuda(ordinal).with_context(|| format!("--device {s}"))
+            Ok(Some(ordinal))
         }
         s => bail!("--device {s}: expected cpu or cuda:N"),
+    }
+}
+
+/// Parse `--device` and open it.
+pub fn parse_device(spec: &str) -> anyhow::Result<Device> {
+    match device_ordinal(spec)? {
+        None => Ok(Device::Cpu),
+        Some(ordinal) => Device::new_cuda(ordinal).with_context(|| format!("--device {spec}")),
     }
 }
 
 /// Load the model directory named by `--model`, then warm it up with one
 /// Plan (so the first real request does not pay for lazy initialisation).
 pub fn load(args: &ServerArgs) -> anyhow::Result<Loaded> {
-    if args.dtype != "f32" {
-        bail!("--dtype {}: this build runs f32 only (bf16/f16 weights are not wired yet)", args.dtype);
-    }
-    if args.max_batch_size == 0 {
-        bail!("--max-batch-size must be at least 1");
-    }
+    // `start` checked them already; benches and tests call `load` directly.
+    args.check()?;
     let device = parse_device(&args.device)?;
     let dir = &args.model;
     if !dir.is_dir() {

@@ -73,6 +73,7 @@ impl RunningServer {
 /// Bind both listeners and start serving; the model loads in the background
 /// while health says NOT_SERVING. Await [`RunningServer::ready`] for SERVING.
 pub async fn start(args: ServerArgs) -> anyhow::Result<RunningServer> {
+    args.check()?;
     let prometheus = metrics::install()?;
     let grpc_listener = tokio::net::TcpListener::bind(args.addr)
         .await
@@ -110,8 +111,9 @@ pub async fn start(args: ServerArgs) -> anyhow::Result<RunningServer> {
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1()?;
 
-    let drain = Duration::from_secs_f64(args.drain_timeout.max(0.0));
-    let grace = Duration::from_secs_f64(args.shutdown_grace.max(0.0));
+    // In range and finite: `args.check()` above.
+    let drain = Duration::from_secs_f64(args.drain_timeout);
+    let grace = Duration::from_secs_f64(args.shutdown_grace);
     let task = tokio::spawn(async move {
         // Model loading and warm-up run on a blocking thread; health flips to
         // SERVING only once a warm-up Plan succeeded.
@@ -150,10 +152,10 @@ pub async fn start(args: ServerArgs) -> anyhow::Result<RunningServer> {
             tracing::info!(drain_timeout_s = drain.as_secs_f64(), "refusing new calls, draining in-flight ones");
         };
 
-        let mut metrics_shutdown = shutdown_rx.clone();
-        let metrics_task = tokio::spawn(metrics::serve(metrics_listener, prometheus, async move {
-            let _ = metrics_shutdown.wait_for(|stop| *stop).await;
-        }));
+        // `/metrics` stays up through the grace period and the drain, so that
+        // Prometheus scrapes `worldfly_serving 0` and the drained Plans'
+        // latencies; the task is aborted once serving has ended (below).
+        let metrics_task = tokio::spawn(metrics::serve(metrics_listener, prometheus, std::future::pending()));
 
         let mut builder = Server::builder();
         if let Some(tls) = tls {
@@ -186,10 +188,11 @@ pub async fn start(args: ServerArgs) -> anyhow::Result<RunningServer> {
                 };
                 tokio::select! {
                     r = &mut serve => r.map_err(anyhow::Error::from),
-                    _ = deadline => {
-                        tracing::warn!("drain timeout passed with Plans still in flight; exiting");
-                        Ok(())
-                    }
+                    // Plans were cut off: say so in the exit status too.
+                    _ = deadline => Err(anyhow::anyhow!(
+                        "--drain-timeout {} s passed with Plans still in flight; exiting without them",
+                        drain.as_secs_f64()
+                    )),
                 }
             }
         };
@@ -221,8 +224,10 @@ fn install_model(loaded: engine::Loaded, args: &ServerArgs, state: &ReadyState) 
         max_queue: args.max_queue,
         batch_wait: Duration::from_millis(args.batch_wait_ms),
     };
+    let workers = backends.len();
+    let in_flight = args.max_queue.saturating_add(args.max_batch_size.saturating_mul(workers));
     let (batcher, _threads) = Batcher::start(backends, config).map_err(|e| format!("starting the model threads: {e}"))?;
-    state.set(batcher, limits, info);
+    state.set(batcher, limits, info, in_flight);
     Ok(())
 }
 

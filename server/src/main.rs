@@ -34,6 +34,15 @@ async fn serve(args: ServerArgs) -> anyhow::Result<()> {
         _ = sigterm.recv() => tracing::info!("SIGTERM"),
     }
     server.shutdown();
+    // A second signal during the grace period or the drain exits at once.
+    tokio::spawn(async move {
+        tokio::select! {
+            _ = tokio::signal::ctrl_c() => {}
+            _ = sigterm.recv() => {}
+        }
+        tracing::warn!("second signal: exiting without draining");
+        std::process::exit(130);
+    });
     server.wait().await?;
     tracing::info!("drained; bye");
     Ok(())

@@ -64,7 +64,7 @@ fn describe() {
     use metrics::{describe_counter, describe_gauge, describe_histogram, Unit};
     describe_histogram!(PLAN_DURATION, Unit::Seconds, "Plan latency per step, receipt to response");
     describe_histogram!(QUEUE_DURATION, Unit::Seconds, "Time a Plan waited for the model thread");
-    describe_histogram!(TEXT_ENCODE_DURATION, Unit::Seconds, "Tokenising + text encoder per request (cache misses)");
+    describe_histogram!(TEXT_ENCODE_DURATION, Unit::Seconds, "Tokenising + text encoder per request (0 on an instruction-cache hit)");
     describe_histogram!(FRAME_ENCODE_DURATION, Unit::Seconds, "Frame VAE encoding per request");
     describe_histogram!(DENOISE_DURATION, Unit::Seconds, "All Euler steps of the sampler per batch");
     describe_histogram!(FRAME_DECODE_DURATION, Unit::Seconds, "VAE decoding of imagined frames per request");

@@ -8,6 +8,7 @@ use std::{
     time::{Duration, Instant},
 };
 
+use tokio::sync::Semaphore;
 use tonic::{Request, Response, Status};
 use tracing::Instrument;
 use worldfly_proto::{
@@ -23,7 +24,7 @@ use crate::{
     batcher::{Batcher, PlanResult},
     error::PlanError,
     metrics::{self as m, ms},
-    validate::{validate, Limits},
+    validate::{self, validate, Limits},
 };
 
 /// What the service needs once the model is loaded.
@@ -31,6 +32,12 @@ struct Ready {
     batcher: Batcher,
     limits: Arc<Limits>,
     info: InfoResponse,
+    /// Plans admitted and not yet answered: the queue's capacity plus what
+    /// the model workers compute at once. Taken before a request's frames
+    /// are decoded, so that a flood of large requests is refused before it
+    /// costs decoding memory and CPU (the batcher's own queue bound applies
+    /// only after decoding).
+    admission: Arc<Semaphore>,
 }
 
 /// Shared between the service and the lifecycle code in `lib.rs`: empty while
@@ -43,8 +50,11 @@ pub struct ReadyState {
 }
 
 impl ReadyState {
-    pub fn set(&self, batcher: Batcher, limits: Limits, info: InfoResponse) {
-        let _ = self.ready.set(Ready { batcher, limits: Arc::new(limits), info });
+    /// Publish the loaded model; `in_flight` is the most Plans admitted at
+    /// once (see [`Ready::admission`]).
+    pub fn set(&self, batcher: Batcher, limits: Limits, info: InfoResponse, in_flight: usize) {
+        let admission = Arc::new(Semaphore::new(in_flight.max(1)));
+        let _ = self.ready.set(Ready { batcher, limits: Arc::new(limits), info, admission });
     }
 
     pub fn begin_drain(&self) {
@@ -77,6 +87,11 @@ impl PlannerService {
 
     async fn plan_inner(&self, request: PlanRequest, received: Instant, deadline: Option<Instant>) -> Result<PlanResponse, PlanError> {
         let ready = self.state.get()?;
+        let _admitted = ready
+            .admission
+            .clone()
+            .try_acquire_owned()
+            .map_err(|_| PlanError::QueueFull { capacity: ready.batcher.config().max_queue })?;
         let limits = ready.limits.clone();
         // PNG/JPEG decoding and resizing are CPU work: keep them off the runtime's workers.
         let job = tokio::task::spawn_blocking(move || validate(request, &limits))
@@ -154,15 +169,18 @@ impl Planner for PlannerService {
         let received = Instant::now();
         let deadline = grpc_deadline(&request, received);
         let request = request.into_inner();
-        let span = tracing::info_span!("plan", episode_id = %request.episode_id, step = request.step);
+        // The id goes into every log line of this call: only a valid one
+        // (validation refuses the request otherwise).
+        let logged_id = if validate::episode_id_problem(&request.episode_id).is_none() { request.episode_id.as_str() } else { "<invalid>" };
+        let span = tracing::info_span!("plan", episode_id = %logged_id, step = request.step);
+        let outcome = RecordOnDrop::new(received);
         let result = self.plan_inner(request, received, deadline).instrument(span.clone()).await;
         let elapsed = received.elapsed();
         let code = match &result {
             Ok(_) => tonic::Code::Ok,
             Err(e) => e.code(),
         };
-        metrics::counter!(m::REQUESTS_TOTAL, "code" => format!("{code:?}")).increment(1);
-        metrics::histogram!(m::PLAN_DURATION).record(elapsed.as_secs_f64());
+        outcome.record(code);
         span.in_scope(|| match &result {
             Ok(r) => tracing::info!(total_ms = ms(elapsed), batch = r.timing.as_ref().map(|t| t.batch_size), "plan ok"),
             Err(e) => tracing::warn!(code = ?code, error = %e, "plan failed"),
@@ -175,6 +193,40 @@ impl Planner for PlannerService {
         let code = result.as_ref().map_or_else(|e| e.code(), |_| tonic::Code::Ok);
         metrics::counter!(m::REQUESTS_TOTAL, "code" => format!("{code:?}")).increment(1);
         result.map(Response::new).map_err(Status::from)
+    }
+}
+
+/// Records a Plan's status code and latency once it ends. A call whose
+/// client cancels (RST_STREAM, a disconnect) is dropped by the transport
+/// mid-await and never reaches the recording code after it, so the drop
+/// records it as CANCELLED: `worldfly_plan_duration_seconds` then covers
+/// every Plan that reached the service.
+struct RecordOnDrop {
+    received: Instant,
+    recorded: bool,
+}
+
+impl RecordOnDrop {
+    fn new(received: Instant) -> Self {
+        RecordOnDrop { received, recorded: false }
+    }
+
+    fn record(mut self, code: tonic::Code) {
+        self.emit(code);
+    }
+
+    fn emit(&mut self, code: tonic::Code) {
+        self.recorded = true;
+        metrics::counter!(m::REQUESTS_TOTAL, "code" => format!("{code:?}")).increment(1);
+        metrics::histogram!(m::PLAN_DURATION).record(self.received.elapsed().as_secs_f64());
+    }
+}
+
+impl Drop for RecordOnDrop {
+    fn drop(&mut self) {
+        if !self.recorded {
+            self.emit(tonic::Code::Cancelled);
+        }
     }
 }
 

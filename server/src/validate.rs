@@ -31,6 +31,21 @@ pub struct Limits {
     /// The model reads the leg distance too (`odometry_leg`): the odometry
     /// must carry `leg_distance_m`.
     pub odometry_leg_required: bool,
+    /// The model has a world-model branch and can return imagined frames.
+    pub supports_future_frames: bool,
+}
+
+/// Longest accepted `episode_id`, bytes.
+pub const MAX_EPISODE_ID_BYTES: usize = 256;
+
+/// What is wrong with an episode id, if anything: it is written into every
+/// log line of its call, so a huge one would bloat the logs and a newline
+/// could forge log lines.
+pub fn episode_id_problem(id: &str) -> Option<String> {
+    if id.len() > MAX_EPISODE_ID_BYTES {
+        return Some(format!("{} bytes exceeds the limit of {MAX_EPISODE_ID_BYTES} bytes", id.len()));
+    }
+    id.chars().find(|c| c.is_control()).map(|c| format!("must not contain control characters (found {c:?})"))
 }
 
 /// A validated request, frames decoded and resized to the model's resolution.
@@ -82,7 +97,16 @@ pub fn validate(request: PlanRequest, limits: &Limits) -> Result<PlanJob, PlanEr
             ),
         ));
     }
+    if let Some(problem) = episode_id_problem(&request.episode_id) {
+        return Err(PlanError::invalid("episode_id", problem));
+    }
     let options = request.options.unwrap_or_default();
+    if options.return_future_frames && !limits.supports_future_frames {
+        return Err(PlanError::invalid(
+            "options.return_future_frames",
+            "this model has no world-model branch and imagines no frames (InfoResponse.supports_future_frames is false)",
+        ));
+    }
     let denoising_steps = options.denoising_steps.unwrap_or(limits.default_denoising_steps);
     if denoising_steps == 0 || denoising_steps > limits.max_denoising_steps {
         return Err(PlanError::invalid(
@@ -151,6 +175,7 @@ mod tests {
             model_height: 8,
             odometry_required: false,
             odometry_leg_required: false,
+            supports_future_frames: true,
         }
     }
 
@@ -204,6 +229,16 @@ mod tests {
         let mut r = request();
         r.frames[1].data.pop();
         assert_eq!(field(r), "frames[1].data");
+        assert_eq!(field(PlanRequest { episode_id: "e".repeat(MAX_EPISODE_ID_BYTES + 1), ..request() }), "episode_id");
+        assert_eq!(field(PlanRequest { episode_id: "ep\nINFO forged line".into(), ..request() }), "episode_id");
+        assert!(validate(PlanRequest { episode_id: "e".repeat(MAX_EPISODE_ID_BYTES), ..request() }, &limits()).is_ok());
+        let frames_wanted = Some(PlanOptions { return_future_frames: true, ..Default::default() });
+        assert!(validate(PlanRequest { options: frames_wanted.clone(), ..request() }, &limits()).is_ok());
+        let action_only = Limits { supports_future_frames: false, ..limits() };
+        match validate(PlanRequest { options: frames_wanted, ..request() }, &action_only) {
+            Err(PlanError::InvalidArgument { field, .. }) => assert_eq!(field, "options.return_future_frames"),
+            other => panic!("expected InvalidArgument, got {other:?}"),
+        }
         let odometry = |distance_m| Some(v1::Odometry { distance_m, turned_deg: 30.0, leg_distance_m: None });
         assert_eq!(field(PlanRequest { odometry: odometry(-3.0), ..request() }), "odometry.distance_m");
     }

@@ -187,6 +187,38 @@ async fn a_full_queue_is_resource_exhausted_at_once_and_deadlines_are_honoured()
     server.wait().await.unwrap();
 }
 
+/// A Plan its client gives up on is still counted, as CANCELLED, and a flag
+/// value the server cannot run with fails `start` before anything is bound.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_cancelled_plan_is_counted_and_bad_flags_fail_before_binding() {
+    let model = tiny_model_dir();
+    let server = start_server(model.path(), |a| a.max_denoising_steps = 1000).await;
+    let mut c = client(server.grpc_addr).await;
+    let mut slow = request(rgb8_frames(32, 32, 3));
+    slow.options.as_mut().unwrap().denoising_steps = Some(1000);
+    // Dropping the call's future resets its stream; the server drops the handler.
+    let given_up = tokio::time::timeout(Duration::from_millis(100), c.plan(slow)).await;
+    assert!(given_up.is_err(), "a 1000-step plan of the tiny model takes longer than 100 ms");
+    let mut body = String::new();
+    for _ in 0..50 {
+        body = worldfly_tests::http_get(server.metrics_addr, "/metrics").await;
+        if body.contains("worldfly_requests_total{code=\"Cancelled\"}") {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    assert!(body.contains("worldfly_requests_total{code=\"Cancelled\"}"), "/metrics:\n{body}");
+    server.shutdown();
+    server.wait().await.unwrap();
+
+    let mut args = worldfly_server::ServerArgs::for_model(model.path());
+    args.addr = "127.0.0.1:0".parse().unwrap();
+    args.metrics_addr = "127.0.0.1:0".parse().unwrap();
+    args.dtype = "bf16".into();
+    let refused = worldfly_server::start(args).await.err().expect("--dtype bf16 is refused by start");
+    assert!(refused.to_string().starts_with("--dtype bf16"), "{refused}");
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn api_key_is_required_but_health_stays_open() {
     let model = tiny_model_dir();
@@ -218,8 +250,11 @@ async fn health_flips_at_shutdown_and_in_flight_plans_finish() {
     tokio::time::sleep(Duration::from_millis(20)).await;
     server.shutdown();
     tokio::time::sleep(Duration::from_millis(100)).await;
-    // During the grace period the health service says NOT_SERVING.
+    // During the grace period the health service says NOT_SERVING, and
+    // `/metrics` still answers, so Prometheus sees the server go.
     assert_eq!(health_status(addr).await.unwrap(), ServingStatus::NotServing);
+    let body = worldfly_tests::http_get(server.metrics_addr, "/metrics").await;
+    assert!(body.contains("worldfly_serving 0"), "/metrics during the drain:\n{body}");
     let resp = in_flight.await.unwrap().expect("the in-flight plan finishes during the drain");
     assert_eq!(resp.into_inner().actions.len(), 4);
     server.wait().await.unwrap();
@@ -270,6 +305,12 @@ async fn action_noise_scale_flag_is_reported_and_applied() {
     let a = c.plan(seeded(1)).await.unwrap().into_inner();
     let b = c.plan(seeded(2)).await.unwrap().into_inner();
     assert_ne!(a.actions, b.actions, "at scale 1 the seed must matter");
+    // An action-only model imagines no frames: asking for them is an error, not an empty list.
+    let mut wants_frames = seeded(1);
+    wants_frames.options.as_mut().unwrap().return_future_frames = true;
+    let status = c.plan(wants_frames).await.unwrap_err();
+    assert_eq!(status.code(), Code::InvalidArgument, "{status:?}");
+    assert!(status.message().starts_with("options.return_future_frames:"), "{}", status.message());
     default.shutdown();
     default.wait().await.unwrap();
 
