@@ -101,10 +101,12 @@ struct EvalArgs {
     /// Step cap per episode.
     #[arg(long, default_value_t = DEFAULT_MAX_STEPS)]
     max_steps: usize,
-    /// Write DIR/episodes.jsonl and DIR/summary.json.
+    /// Write DIR/episodes.jsonl and DIR/summary.json (a DIR that already
+    /// holds episodes needs --resume).
     #[arg(long, value_name = "DIR")]
     out: Option<PathBuf>,
-    /// Skip episodes already recorded in DIR/episodes.jsonl.
+    /// Skip episodes already recorded in DIR/episodes.jsonl (refused unless
+    /// DIR/summary.json records this run's split, policy and settings).
     #[arg(long, requires = "out")]
     resume: bool,
     /// Also store each episode's first-person frames (and, with
@@ -187,6 +189,14 @@ struct LlmArgs {
     /// On an endpoint error keep the template instruction (with a warning) instead of failing.
     #[arg(long, requires = "llm_endpoint")]
     llm_fallback: bool,
+}
+
+/// Where [`apply_llm`] takes the instructions from, as `summary.json` records it.
+fn instruction_source(llm: &LlmArgs) -> String {
+    match &llm.llm_endpoint {
+        None => "templates".to_string(),
+        Some(url) => format!("llm {} at {url}", llm.llm_model),
+    }
 }
 
 /// Replace template instructions by LLM-merged ones when an endpoint is given.
@@ -490,6 +500,8 @@ fn evaluate(args: EvalArgs) -> Result<()> {
         let run = EvalRun {
             split: split.name(),
             episode_seed: args.seed,
+            // The expert reads no seed.
+            policy_seed: (args.policy == PolicyKind::Random).then_some(args.policy_seed),
             config: EvalConfig { max_steps: args.max_steps, success_radius: args.success_radius },
             out_dir: args.out.as_deref(),
             resume: args.resume,
@@ -557,6 +569,8 @@ struct RemoteRun<'a> {
     config: EvalConfig,
     seed: u64,
     policy_seed: u64,
+    /// [`instruction_source`] of the episodes.
+    instructions: String,
     out: Option<&'a std::path::Path>,
     resume: bool,
     save_frames: bool,
@@ -569,6 +583,7 @@ impl<'a> RemoteRun<'a> {
             config: EvalConfig { max_steps: args.max_steps, success_radius: args.success_radius },
             seed: args.seed,
             policy_seed: args.policy_seed,
+            instructions: instruction_source(&args.llm),
             out: args.out.as_deref(),
             resume: args.resume,
             save_frames: args.save_frames,
@@ -651,6 +666,8 @@ fn evaluate_remote(
         split: split.name(),
         episode_seed: args.seed,
         policy: &policy,
+        policy_seed: args.policy_seed,
+        instructions: &args.instructions,
         out_dir: args.out,
         resume: args.resume,
         progress: Some(progress),
@@ -758,6 +775,7 @@ fn takeover(args: TakeoverArgs) -> Result<()> {
         config: EvalConfig { max_steps: args.max_steps, success_radius: DEFAULT_SUCCESS_RADIUS },
         seed: args.seed,
         policy_seed: args.policy_seed,
+        instructions: "templates".to_string(),
         out: Some(&rollouts),
         resume: true,
         save_frames: false,

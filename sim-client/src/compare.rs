@@ -8,8 +8,11 @@
 //! bootstrap interval and a p-value, from the exact McNemar test for the
 //! per-episode rates (SR, OSR, collisions) and from the paired sign-flip
 //! permutation test for the means (NE, SPL). The runs must match: same
-//! split, same success radius, the same episode ids, each once; anything
-//! else is refused with the field that differs.
+//! split, same success radius, step cap and instructions (where both
+//! recorded them), the same episode ids, each once; anything else is
+//! refused with the field that differs. A policy seed or
+//! `--imagination-metrics` that differs is what one may mean to compare, so
+//! it is only noted.
 
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
@@ -17,7 +20,7 @@ use std::path::{Path, PathBuf};
 use serde::Serialize;
 
 use crate::eval::{read_records, EvalError};
-use crate::metrics::{mean, EndedBy, EpisodeRecord, Summary};
+use crate::metrics::{mean, EndedBy, EpisodeRecord, SettingDifference, Summary};
 use crate::splits::CANONICAL_SEED;
 use crate::uncertainty::{mcnemar_exact_p, paired_bootstrap_interval, sign_flip_p, Interval, LEVEL};
 
@@ -96,6 +99,9 @@ impl Run {
             }
             if a.policy != b.policy || a.model != b.model {
                 return Err(CompareError::Mismatch { field: "policy", detail: detail("evaluated different policies or sampling settings") });
+            }
+            if let Some(d) = a.settings.differences(&b.settings).first() {
+                return Err(CompareError::Mismatch { field: d.flag, detail: detail(&format!("were run with {} and {}", d.recorded, d.other)) });
             }
         }
         Self::from_parts(parts, records, first)
@@ -176,6 +182,9 @@ pub struct Comparison {
     pub metrics: Vec<MetricDifference>,
     pub resamples: usize,
     pub seed: u64,
+    /// Settings the runs differ in that do not make them incomparable
+    /// (`--policy-seed 0 in A, 1 in B`), printed above the table.
+    pub notes: Vec<String>,
 }
 
 /// A p-value to three decimals; below 0.001 as `<0.001`, not as a 0 no test can give.
@@ -202,6 +211,26 @@ fn some_of<'a>(ids: impl Iterator<Item = &'a str>) -> String {
     }
 }
 
+/// The recorded settings A and B differ in (every pair of their parts:
+/// a pooled side's parts agree where recorded, but may not all record).
+fn setting_differences(a: &Run, b: &Run) -> Vec<SettingDifference> {
+    let mut out: Vec<SettingDifference> = Vec::new();
+    for (_, x) in &a.parts {
+        for (_, y) in &b.parts {
+            for d in x.settings.differences(&y.settings) {
+                if !out.iter().any(|o| o.flag == d.flag) {
+                    out.push(d);
+                }
+            }
+        }
+    }
+    out
+}
+
+/// Settings of the protocol: a run with another step cap or other
+/// instructions flew other tasks, like one with another success radius.
+const PROTOCOL_FLAGS: [&str; 2] = ["--max-steps", "--llm-endpoint / --llm-model"];
+
 fn check_comparable(a: &Run, b: &Run) -> Result<(), CompareError> {
     if a.split() != b.split() {
         return Err(CompareError::Mismatch { field: "split", detail: format!("A is {}, B is {}", a.split(), b.split()) });
@@ -211,6 +240,9 @@ fn check_comparable(a: &Run, b: &Run) -> Result<(), CompareError> {
             field: "success_radius",
             detail: format!("A used {} m, B {} m", a.success_radius(), b.success_radius()),
         });
+    }
+    if let Some(d) = setting_differences(a, b).into_iter().find(|d| PROTOCOL_FLAGS.contains(&d.flag)) {
+        return Err(CompareError::Mismatch { field: d.flag, detail: format!("A used {}, B {}", d.recorded, d.other) });
     }
     let (ia, ib) = (ids(a), ids(b));
     if ia != ib {
@@ -299,12 +331,16 @@ impl Comparison {
             ],
             resamples,
             seed,
+            notes: setting_differences(a, b).iter().map(|d| format!("{} {} in A, {} in B", d.flag, d.recorded, d.other)).collect(),
         })
     }
 
     /// The comparison as a table, one row per metric, then the reading.
     pub fn table(&self) -> String {
         let mut s = format!("paired comparison on {}, {} common episodes\n  A: {}\n  B: {}\n", self.split, self.episodes, self.a, self.b);
+        for n in &self.notes {
+            s.push_str(&format!("  note: the runs differ in {n}\n"));
+        }
         s.push_str(&format!("{:<14} {:>8} {:>8} {:>8}   {:<20} {:>7}  test\n", "metric", "A", "B", "A - B", "95 % interval", "p"));
         for m in &self.metrics {
             let name = format!("{} ({})", m.metric, m.unit);
@@ -405,6 +441,35 @@ mod tests {
         assert!(err.to_string().contains("e0 has expert_length 35 in A and 44 in B"), "{err}");
     }
 
+    /// Runs with another step cap or other instructions flew other tasks:
+    /// refused, where both recorded the setting; another policy seed is
+    /// what one may compare, so it is noted above the table.
+    #[test]
+    fn runs_with_other_protocol_settings_are_refused_and_other_seeds_noted() {
+        use crate::metrics::RunSettings;
+        let a: Vec<EpisodeRecord> = (0..6).map(|i| record(&format!("e{i}"), 5.0, EndedBy::Stop)).collect();
+        let with = |name: &str, settings: RunSettings| {
+            let mut r = run(Path::new(name), &a, "easy");
+            r.parts[0].1.settings = settings;
+            r
+        };
+        let recorded = RunSettings { max_steps: Some(100), policy_seed: Some(0), instructions: Some("templates".into()), ..RunSettings::default() };
+        let base = with("a", recorded.clone());
+        let capped = with("c", RunSettings { max_steps: Some(50), ..recorded.clone() });
+        let err = Comparison::of(&base, &capped, 100, 0).unwrap_err();
+        assert!(err.to_string().contains("the runs differ in --max-steps: A used 100, B 50"), "{err}");
+        let llm = with("l", RunSettings { instructions: Some("llm qwen3-vl at http://x".into()), ..recorded.clone() });
+        let err = Comparison::of(&base, &llm, 100, 0).unwrap_err();
+        assert!(err.to_string().contains("--llm-endpoint / --llm-model: A used templates, B llm qwen3-vl at http://x"), "{err}");
+        // A run from before the settings were recorded compares with any.
+        assert!(Comparison::of(&with("old", RunSettings::default()), &capped, 100, 0).unwrap().notes.is_empty());
+        let seeded = with("s", RunSettings { policy_seed: Some(1), ..recorded.clone() });
+        let c = Comparison::of(&base, &seeded, 100, 0).unwrap();
+        assert_eq!(c.notes, ["--policy-seed 0 in A, 1 in B"]);
+        assert!(c.table().contains("\n  note: the runs differ in --policy-seed 0 in A, 1 in B\n"), "{}", c.table());
+        assert!(Comparison::of(&base, &base, 100, 0).unwrap().notes.is_empty());
+    }
+
     #[test]
     fn one_policys_splits_pool_into_one_side() {
         let out = tempfile::tempdir().unwrap();
@@ -435,8 +500,18 @@ mod tests {
         let err = Run::load_all(&[ae.clone(), be.clone()]).unwrap_err();
         assert!(err.to_string().contains("split") && err.to_string().contains("are both easy"), "{err}");
         assert!(matches!(Run::load_all(&[]), Err(CompareError::NoRun)));
-        let err = Run::load_all(&[ae, bh]).unwrap_err();
+        let err = Run::load_all(&[ae.clone(), bh]).unwrap_err();
         assert!(err.to_string().contains("the runs differ in policy"), "{err}");
+        // One policy's runs of two splits with other settings do not pool.
+        let summary_path = ah.join("summary.json");
+        let mut s: Summary = serde_json::from_str(&std::fs::read_to_string(&summary_path).unwrap()).unwrap();
+        s.settings.max_steps = Some(50);
+        std::fs::write(&summary_path, serde_json::to_string(&s).unwrap()).unwrap();
+        let mut e: Summary = serde_json::from_str(&std::fs::read_to_string(ae.join("summary.json")).unwrap()).unwrap();
+        e.settings.max_steps = Some(100);
+        std::fs::write(ae.join("summary.json"), serde_json::to_string(&e).unwrap()).unwrap();
+        let err = Run::load_all(&[ae, ah]).unwrap_err();
+        assert!(err.to_string().contains("the runs differ in --max-steps") && err.to_string().contains("were run with 100 and 50"), "{err}");
     }
 
     #[test]
@@ -452,7 +527,7 @@ mod tests {
         lines.push(lines[1].clone());
         std::fs::write(dir.path().join("episodes.jsonl"), lines.join("\n") + "\n").unwrap();
         let err = Run::load(dir.path()).unwrap_err();
-        assert!(err.to_string().contains("episode e1 is recorded 2 times"), "{err}");
+        assert!(err.to_string().contains("line 4: episode e1 is recorded again (first at line 2)"), "{err}");
         lines.pop();
         std::fs::write(dir.path().join("episodes.jsonl"), lines.join("\n") + "\n").unwrap();
         let run = Run::load(dir.path()).unwrap();

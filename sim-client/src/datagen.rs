@@ -5,11 +5,12 @@
 //!   OpenFly's fields `image_path` (folder of the episode's frames, relative to
 //!   `DIR`), `gpt_instruction`, `action` (primitive indices, the final Stop
 //!   included), `index_list` (frame ids as strings, `"0"`, `"1"`, ...), `pos`
-//!   (`[x, y, z]` per step) and `yaw` (radians per step), plus ours: `id`, `map`,
-//!   `intersection`, `split`, `goal`, `expert_length`, `start_yaw`, and for
-//!   takeover episodes (`sim-client takeover`) `expert_from`: the first step
-//!   whose action is the expert's (the steps before it are the policy's
-//!   flight, history for the trainer but not samples).
+//!   (`[x, y, z]` per step) and `yaw` (radians per step; the start yaw is
+//!   `yaw[0]`), plus ours: `id`, `map`, `intersection`, `split`, `goal`,
+//!   `expert_length`, and for takeover episodes (`sim-client takeover`)
+//!   `expert_from`: the first step whose action is the expert's (the steps
+//!   before it are the policy's flight, history for the trainer but not
+//!   samples).
 //! - `DIR/images/{id}/{k:03}.png`: the 224x224 first-person frame observed
 //!   before action `k` (so frame `k` pairs with `action[k]`, `pos[k]`, `yaw[k]`).
 //!

@@ -374,7 +374,7 @@ mod tests {
         let frames_dir = out.path().join(FRAMES_DIR);
         let lookup = |_: &Episode| Some((kin, Some(&XCAMERA as &dyn crate::eval::Camera)));
         let mut recorder = FrameRecorder::new(Box::new(ExpertPolicy::default()), &frames_dir);
-        let run = EvalRun { split: "easy", episode_seed: 0, config: EvalConfig::default(), out_dir: None, resume: false, progress: None };
+        let run = EvalRun { split: "easy", episode_seed: 0, policy_seed: None, config: EvalConfig::default(), out_dir: None, resume: false, progress: None };
         let summary = run_split(&run, &mut recorder, &eps, &lookup).unwrap();
         assert_eq!((summary.policy.as_str(), summary.sr), ("expert", 1.0));
         // The first episode was written when the second started, the second by finish().

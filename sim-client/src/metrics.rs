@@ -231,6 +231,63 @@ pub struct ModelInfo {
     pub consensus: Option<usize>,
 }
 
+/// The flags besides the split, `--seed`, the success radius and the
+/// model's sampling ([`ModelInfo`]) that change a run's results, recorded
+/// in `summary.json` so that `--resume` and `compare` can refuse to mix
+/// runs made otherwise. Each is recorded by the runs it applies to (the
+/// policy seed by the random and server policies, which read it) and is
+/// absent from summaries written before it was: an absent one is not
+/// compared, since nothing says what that run used.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct RunSettings {
+    /// `--max-steps`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_steps: Option<usize>,
+    /// `--policy-seed` (random and server policies).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub policy_seed: Option<u64>,
+    /// `--imagination-metrics` (server policies).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub imagination_metrics: Option<bool>,
+    /// Where the instructions the policy read came from (server policies):
+    /// `templates`, or `llm MODEL at ENDPOINT` (`--llm-endpoint`, `--llm-model`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub instructions: Option<String>,
+}
+
+/// One setting two runs recorded differently: the flag, this side's value, the other's.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SettingDifference {
+    pub flag: &'static str,
+    pub recorded: String,
+    pub other: String,
+}
+
+impl RunSettings {
+    pub fn is_empty(&self) -> bool {
+        *self == RunSettings::default()
+    }
+
+    /// The settings recorded by both `self` and `other` that differ.
+    pub fn differences(&self, other: &RunSettings) -> Vec<SettingDifference> {
+        fn differ<T: PartialEq + std::fmt::Display>(flag: &'static str, a: &Option<T>, b: &Option<T>) -> Option<SettingDifference> {
+            match (a, b) {
+                (Some(a), Some(b)) if a != b => Some(SettingDifference { flag, recorded: a.to_string(), other: b.to_string() }),
+                _ => None,
+            }
+        }
+        [
+            differ("--max-steps", &self.max_steps, &other.max_steps),
+            differ("--policy-seed", &self.policy_seed, &other.policy_seed),
+            differ("--imagination-metrics", &self.imagination_metrics, &other.imagination_metrics),
+            differ("--llm-endpoint / --llm-model", &self.instructions, &other.instructions),
+        ]
+        .into_iter()
+        .flatten()
+        .collect()
+    }
+}
+
 /// `", action noise scale 0.5"` when the sampler's temperature is not the
 /// paper's 1, else nothing.
 pub fn noise_scale_note(scale: f64) -> String {
@@ -418,6 +475,10 @@ pub struct Summary {
     /// The served model, for `server:` policies.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub model: Option<ModelInfo>,
+    /// The other settings that change the results (absent from summaries
+    /// written before 27 Dec: then nothing of it is compared).
+    #[serde(default, skip_serializing_if = "RunSettings::is_empty")]
+    pub settings: RunSettings,
     /// 95 % intervals of NE / SR / OSR / SPL ([`crate::uncertainty`]);
     /// absent for zero episodes and in summaries written before 21 Dec, night.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -481,6 +542,7 @@ impl Summary {
                 })
             },
             model: None,
+            settings: RunSettings::default(),
             intervals: None,
         }
     }

@@ -329,7 +329,11 @@ pub fn check_info(server: &str, info: &InfoResponse, need: &Requirements) -> Res
     Ok(())
 }
 
-/// Several servers must serve the very same model, or the run would mix models.
+/// Several servers must serve the very same model with the same sampling
+/// settings, or the run would mix policies (and its summary, which records
+/// the first server's Info, would describe only some of its episodes). Info
+/// fields that shape a plan are compared; limits, the device and the
+/// server version are not.
 pub fn check_same_model(infos: &[(String, InfoResponse)]) -> Result<(), RemoteError> {
     let Some((first_url, first)) = infos.first() else { return Ok(()) };
     for (url, info) in &infos[1..] {
@@ -340,6 +344,30 @@ pub fn check_same_model(infos: &[(String, InfoResponse)]) -> Result<(), RemoteEr
                     "serves model {} (sha256 {}) but {first_url} serves {} (sha256 {}); all --server URLs must serve the same model",
                     info.model_id, info.model_sha256, first.model_id, first.model_sha256
                 ),
+            });
+        }
+        // Older servers leave the noise scale out: they sampled at 1.
+        let noise = |i: &InfoResponse| i.action_noise_scale.unwrap_or(1.0).to_string();
+        let fields: [(&str, String, String); 10] = [
+            ("variant", info.variant.clone(), first.variant.clone()),
+            ("preset", info.preset.clone(), first.preset.clone()),
+            ("default_denoising_steps", info.default_denoising_steps.to_string(), first.default_denoising_steps.to_string()),
+            ("action_noise_scale", noise(info), noise(first)),
+            ("image_width x image_height", format!("{}x{}", info.image_width, info.image_height), format!("{}x{}", first.image_width, first.image_height)),
+            ("frame_codec", info.frame_codec.clone(), first.frame_codec.clone()),
+            ("max_instruction_tokens", info.max_instruction_tokens.to_string(), first.max_instruction_tokens.to_string()),
+            ("odometry_conditioning", info.odometry_conditioning.to_string(), first.odometry_conditioning.to_string()),
+            ("odometry_leg", info.odometry_leg.to_string(), first.odometry_leg.to_string()),
+            ("action_space", format!("{:?}", info.action_space), format!("{:?}", first.action_space)),
+        ];
+        if let Some((field, this, there)) = fields.into_iter().find(|(_, a, b)| a != b) {
+            let differs = match field {
+                "action_space" => format!("Info.action_space is another table than {first_url}'s"),
+                _ => format!("Info.{field} is {this} but {first_url} has {there}"),
+            };
+            return Err(RemoteError::Incompatible {
+                server: url.clone(),
+                problem: format!("{differs}; all --server URLs must serve the same model with the same settings"),
             });
         }
     }
@@ -408,6 +436,29 @@ mod tests {
         assert!(check_same_model(&[("a".into(), info(3, 4)), ("b".into(), info(3, 4))]).is_ok());
         let e = check_same_model(&[("a".into(), info(3, 4)), ("b".into(), other)]).unwrap_err().to_string();
         assert!(e.contains("same model"), "{e}");
+    }
+
+    /// Servers of one model that would sample otherwise are refused too,
+    /// naming the server and the Info field.
+    #[test]
+    fn servers_with_other_sampling_settings_are_refused_naming_the_field() {
+        let base = || InfoResponse { default_denoising_steps: 10, action_noise_scale: Some(1.0), ..info(3, 4) };
+        // A server older than the noise scale field sampled at 1.
+        assert!(check_same_model(&[("a".into(), base()), ("b".into(), InfoResponse { action_noise_scale: None, ..base() })]).is_ok());
+        // The device and server version may differ.
+        let elsewhere = InfoResponse { device: "cuda:1".into(), server_version: "0.2.0".into(), ..base() };
+        assert!(check_same_model(&[("a".into(), base()), ("b".into(), elsewhere)]).is_ok());
+        let cases: [(InfoResponse, &str); 5] = [
+            (InfoResponse { action_noise_scale: Some(0.5), ..base() }, "Info.action_noise_scale is 0.5 but http://a has 1"),
+            (InfoResponse { default_denoising_steps: 4, ..base() }, "Info.default_denoising_steps is 4 but http://a has 10"),
+            (InfoResponse { variant: "action-only".into(), ..base() }, "Info.variant is action-only but http://a has worldfly"),
+            (InfoResponse { odometry_conditioning: true, ..base() }, "Info.odometry_conditioning is true"),
+            (InfoResponse { action_space: vec![Default::default()], ..base() }, "Info.action_space is another table"),
+        ];
+        for (other, want) in cases {
+            let e = check_same_model(&[("http://a".into(), base()), ("http://b".into(), other)]).unwrap_err().to_string();
+            assert!(e.starts_with("server http://b: ") && e.contains(want), "{e}");
+        }
     }
 
     #[tokio::test]

@@ -495,7 +495,15 @@ mod tests {
         let eps = b.generate(Split::Hard, 0, 2).unwrap();
         let run_dir = tempfile::tempdir().unwrap();
         let world = |e: &Episode| b.context(&e.map).map(|c| (c.kinematics(), None));
-        let run = EvalRun { split: "hard", episode_seed: 0, config: EvalConfig::default(), out_dir: Some(run_dir.path()), resume: false, progress: None };
+        let run = EvalRun {
+            split: "hard",
+            episode_seed: 0,
+            policy_seed: None,
+            config: EvalConfig::default(),
+            out_dir: Some(run_dir.path()),
+            resume: false,
+            progress: None,
+        };
         let summary = run_split(&run, &mut ExpertPolicy::default(), &eps, &world).unwrap();
         assert_eq!(summary.episodes, 2);
         let map_refs: Vec<&CityMap> = b.contexts.iter().map(|c| &c.map).collect();

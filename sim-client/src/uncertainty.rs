@@ -104,14 +104,20 @@ pub fn bootstrap_mean_interval(values: &[f64], resamples: usize, seed: u64) -> O
 pub fn mcnemar_exact_p(only_a: usize, only_b: usize) -> f64 {
     let n = only_a + only_b;
     let k = only_a.min(only_b);
-    // P(X <= k) for X ~ Binomial(n, 1/2), term by term: C(n, i) / 2^n.
-    let mut term = 0.5f64.powi(n as i32);
-    let mut tail = term;
+    // P(X <= k) for X ~ Binomial(n, 1/2), term by term: C(n, i) / 2^n, in
+    // logarithms: 2^-n alone underflows to 0 from n = 1075 on (pooled runs
+    // reach that), while the terms near k stay representable.
+    let mut log_term = -(n as f64) * std::f64::consts::LN_2;
+    let mut log_terms = Vec::with_capacity(k + 1);
+    log_terms.push(log_term);
     for i in 0..k {
-        term *= (n - i) as f64 / (i + 1) as f64;
-        tail += term;
+        log_term += ((n - i) as f64).ln() - ((i + 1) as f64).ln();
+        log_terms.push(log_term);
     }
-    (2.0 * tail).min(1.0)
+    // log-sum-exp around the largest term (the last: k <= n / 2).
+    let top = log_terms.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    let scaled: f64 = log_terms.iter().map(|l| (l - top).exp()).sum();
+    (2.0 * (top + scaled.ln()).exp()).min(1.0)
 }
 
 /// Paired sign-flip permutation test of "the mean paired difference is 0":
@@ -234,6 +240,18 @@ mod tests {
         assert!(close(mcnemar_exact_p(10, 0), 2.0 / 1024.0, 1e-12));
         assert_eq!(mcnemar_exact_p(0, 0), 1.0);
         assert_eq!(mcnemar_exact_p(5, 5), 1.0, "capped at 1");
+    }
+
+    /// From 1075 discordant episodes on 2^-n underflows: a balanced pool
+    /// must still give 1 and an unbalanced one its exact tail (the values
+    /// from exact integer arithmetic), not 0.
+    #[test]
+    fn mcnemar_exact_survives_large_pooled_comparisons() {
+        assert_eq!(mcnemar_exact_p(1000, 1000), 1.0);
+        let relative = |p: f64, want: f64| (p - want).abs() <= 1e-9 * want;
+        assert!(relative(mcnemar_exact_p(600, 500), 0.0028195449914364275), "{}", mcnemar_exact_p(600, 500));
+        assert!(relative(mcnemar_exact_p(900, 1100), 8.457089535503927e-06), "{}", mcnemar_exact_p(900, 1100));
+        assert!(relative(mcnemar_exact_p(12, 6), 0.237884521484375), "{}", mcnemar_exact_p(12, 6));
     }
 
     #[test]

@@ -33,10 +33,13 @@ use worldfly_proto::v1::{InfoResponse, PlanOptions, PlanRequest, PlanResponse};
 
 use crate::consensus;
 use crate::episodes::{stream_seed, Episode};
-use crate::eval::{check_resumable_records, store_summary, write_summary, RunInfo, Camera, EpisodeRunner, EvalConfig, EvalError, ProgressFn, RecordFile};
+use crate::eval::{
+    check_resumable, check_resumable_records, store_summary, write_summary, Camera, EpisodeRunner, EvalConfig, EvalError, ProgressFn, RecordFile,
+    RunInfo,
+};
 use crate::frames_out::EpisodeFrames;
 use crate::imagination::{try_compare, QualityMean};
-use crate::metrics::{EpisodeRecord, ModelInfo, Summary};
+use crate::metrics::{EpisodeRecord, ModelInfo, RunSettings, Summary};
 use crate::policy::{id_hash, ActionChunk, CHUNK_LEN, HISTORY_FRAMES};
 use crate::pose::Pose;
 use crate::remote::{check_info, check_same_model, RemoteError, Requirements, ServerPool};
@@ -80,8 +83,6 @@ pub enum WireError {
     Protocol { server: String, episode: String, step: usize, problem: String },
     #[error("episode {episode}: no map named {map:?}")]
     UnknownMap { episode: String, map: String },
-    #[error("--resume: {0}")]
-    Resume(String),
     #[error("--save-frames: {0}")]
     Frames(#[from] crate::frames_out::FramesError),
 }
@@ -111,6 +112,8 @@ pub async fn check_servers(pool: &ServerPool, settings: &WireSettings) -> Result
         check_info(url, info, &need)?;
     }
     check_same_model(&infos)?;
+    // The servers agree on everything that shapes a plan (check_same_model),
+    // so the first one's Info describes the run's model.
     let info = infos.into_iter().next().map(|(_, i)| i).unwrap_or_default();
     let model = ModelInfo {
         model_id: info.model_id.clone(),
@@ -135,55 +138,16 @@ pub struct WireRun<'a> {
     pub episode_seed: u64,
     /// `server:<model_id>` by convention.
     pub policy: &'a str,
+    /// `--policy-seed` (recorded: [`WireSettings::seed`] is derived from it).
+    pub policy_seed: u64,
+    /// Where the instructions came from ([`RunSettings::instructions`]).
+    pub instructions: &'a str,
     pub out_dir: Option<&'a Path>,
     pub resume: bool,
     pub progress: Option<&'a ProgressFn<'a>>,
     /// `--save-frames`: write each finished episode's frame sheets here
     /// ([`crate::frames_out`]) before its record.
     pub save_frames: Option<&'a Path>,
-}
-
-/// A resumed directory must have been recorded with the same model and
-/// settings, or its summary would mix two different policies.
-fn check_resumable(dir: &Path, run: &WireRun<'_>, model: &ModelInfo) -> Result<(), WireError> {
-    let path = dir.join("summary.json");
-    let Ok(text) = std::fs::read_to_string(&path) else { return Ok(()) };
-    let old: Summary = serde_json::from_str(&text)
-        .map_err(|e| WireError::Resume(format!("{}: {e}; remove it or use another --out", path.display())))?;
-    if old.policy != run.policy || old.split != run.split {
-        return Err(WireError::Resume(format!(
-            "{} holds split {} with policy {}, not split {} with policy {}; use another --out",
-            dir.display(),
-            old.split,
-            old.policy,
-            run.split,
-            run.policy
-        )));
-    }
-    if let Some(m) = &old.model {
-        if m.model_sha256 != model.model_sha256
-            || m.denoising_steps != model.denoising_steps
-            || m.action_voting != model.action_voting
-            || m.action_noise_scale != model.action_noise_scale
-            || m.consensus != model.consensus
-        {
-            return Err(WireError::Resume(format!(
-                "{} was recorded with model sha256 {}, {} denoising steps, voting {:?}, action noise scale {}, consensus {:?}; this run has sha256 {}, {} steps, voting {:?}, action noise scale {}, consensus {:?}; use another --out",
-                dir.display(),
-                m.model_sha256,
-                m.denoising_steps,
-                m.action_voting,
-                m.action_noise_scale,
-                m.consensus,
-                model.model_sha256,
-                model.denoising_steps,
-                model.action_voting,
-                model.action_noise_scale,
-                model.consensus
-            )));
-        }
-    }
-    Ok(())
 }
 
 /// Evaluate `episodes` against the pool. Returns the summary over every
@@ -199,13 +163,26 @@ pub fn run_split_remote(
     world: &SyncWorldFn<'_>,
 ) -> Result<Summary, WireError> {
     let radius = settings.config.success_radius;
+    let recorded = RunSettings {
+        max_steps: Some(settings.config.max_steps),
+        policy_seed: Some(run.policy_seed),
+        imagination_metrics: Some(settings.imagination),
+        instructions: Some(run.instructions.to_string()),
+    };
+    let info = RunInfo {
+        split: run.split,
+        policy: run.policy,
+        episode_seed: run.episode_seed,
+        success_radius: radius,
+        model: Some(model),
+        settings: &recorded,
+    };
     let (mut file, mut records) = match run.out_dir {
         Some(dir) => {
-            if run.resume {
-                check_resumable(dir, run, model)?;
-            }
-            let (f, r) = RecordFile::open(dir, run.resume)?;
-            check_resumable_records(&dir.join("episodes.jsonl"), &r, episodes)?;
+            let (f, r) = RecordFile::open(dir, run.resume, |path, records| {
+                check_resumable(dir, records.len(), &info)?;
+                check_resumable_records(path, records, episodes, run.split)
+            })?;
             (Some(f), r)
         }
         None => (None, Vec::new()),
@@ -220,7 +197,6 @@ pub fn run_split_remote(
     }
     // After each episode: the cheap in-progress summary from the records in
     // memory (the same as the file's); at the end: the full one of the file.
-    let info = RunInfo { split: run.split, policy: run.policy, episode_seed: run.episode_seed, success_radius: radius, model: Some(model) };
     let summarise = |records: &[EpisodeRecord]| -> Result<Summary, WireError> {
         Ok(match run.out_dir {
             Some(dir) => write_summary(dir, &info)?,

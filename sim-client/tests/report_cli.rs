@@ -49,7 +49,8 @@ fn an_expert_run_writes_the_report_and_frames_and_report_regenerates_it() {
 /// need no canonical train split to stay clear of, so the debug build stays
 /// fast) records its seed: `report
 /// --run` regenerates that set without being told, `--resume` with the
-/// canonical seed is refused, and `compare` keeps the two sets apart.
+/// canonical seed (or another policy) is refused, and `compare` keeps the
+/// two sets apart.
 #[test]
 fn the_episode_seed_is_recorded_and_followed() {
     let out = tempfile::tempdir().unwrap();
@@ -67,9 +68,16 @@ fn the_episode_seed_is_recorded_and_followed() {
 
     let mut full = vec!["sim-client", "--split", "hard", "--policy", "expert", "--episodes", "2", "--out", s3, "--resume"];
     let err = worldfly_sim::cli::main_with_args(full.clone()).unwrap_err();
-    assert!(format!("{err:#}").contains("another --seed"), "{err:#}");
+    assert!(format!("{err:#}").contains("recorded with --seed 3 (this run: 0)"), "{err:#}");
     full.extend(["--seed", "3"]);
     worldfly_sim::cli::main_with_args(full).unwrap();
+    // Another local policy (or split) is refused as well, not mixed in.
+    let other = ["sim-client", "--split", "hard", "--policy", "random", "--episodes", "2", "--out", s0, "--resume"];
+    let err = worldfly_sim::cli::main_with_args(other).unwrap_err();
+    assert!(format!("{err:#}").contains("--policy expert (this run: random)"), "{err:#}");
+    // And without --resume the finished run is not emptied.
+    let err = worldfly_sim::cli::main_with_args(["sim-client", "--split", "hard", "--policy", "expert", "--episodes", "2", "--out", s0]).unwrap_err();
+    assert!(format!("{err:#}").contains("pass --resume"), "{err:#}");
 
     // The two episode sets pool into one side of four episodes, and neither
     // pairs with the other.

@@ -146,6 +146,19 @@ const FAST: RetryPolicy = RetryPolicy { limit: 5, initial: Duration::from_millis
 /// Connect, check Info, run the episodes into `out`, all off the async workers.
 /// With `frames`, `--save-frames` into `out/frames`.
 async fn evaluate(url: &str, s: WireSettings, eps: Vec<Episode>, out: &Path, frames: bool) -> Result<(ModelInfo, String), WireError> {
+    evaluate_run(url, s, eps, out, frames, false, 0).await
+}
+
+/// [`evaluate`] with `--resume` and `--policy-seed` (recorded only: `s.seed` is the Plans').
+async fn evaluate_run(
+    url: &str,
+    s: WireSettings,
+    eps: Vec<Episode>,
+    out: &Path,
+    frames: bool,
+    resume: bool,
+    policy_seed: u64,
+) -> Result<(ModelInfo, String), WireError> {
     let (url, out) = (url.to_string(), out.to_path_buf());
     let handle = tokio::runtime::Handle::current();
     tokio::task::spawn_blocking(move || {
@@ -156,7 +169,17 @@ async fn evaluate(url: &str, s: WireSettings, eps: Vec<Episode>, out: &Path, fra
         let world_fn = |_: &Episode| Some((Kinematics::new(&world, 1.0), &XCamera as &dyn Camera));
         let frames_dir = out.join(worldfly_sim::frames_out::FRAMES_DIR);
         let save_frames = frames.then_some(frames_dir.as_path());
-        let run = WireRun { split: "easy", episode_seed: 0, policy: "server:scripted", out_dir: Some(&out), resume: false, progress: None, save_frames };
+        let run = WireRun {
+            split: "easy",
+            episode_seed: 0,
+            policy: "server:scripted",
+            policy_seed,
+            instructions: "templates",
+            out_dir: Some(&out),
+            resume,
+            progress: None,
+            save_frames,
+        };
         run_split_remote(&handle, &pool, &model, &run, &s, &eps, &world_fn)?;
         Ok((model, std::fs::read_to_string(out.join("summary.json")).unwrap()))
     })
@@ -282,4 +305,39 @@ async fn a_server_that_stays_away_fails_after_the_retry_limit() {
         other => panic!("expected GaveUp, got {other}"),
     }
     assert!(err.to_string().contains("--resume"), "{err}");
+}
+
+/// A resumed server run must have been recorded with the same settings,
+/// all of them (policy seed and step cap as well as the sampling), or be
+/// refused naming each flag with both values; a folder whose episodes have
+/// lost their summary is refused too, and a fresh run does not empty one.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_server_resume_refuses_other_settings_and_episodes_without_a_summary() {
+    let planner = Arc::new(Scripted::default());
+    let url = serve(planner.clone()).await;
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    evaluate_run(&url, settings(1, None), episodes(2), &out, false, false, 0).await.unwrap();
+    let (before, summary) = (std::fs::read_to_string(out.join("episodes.jsonl")).unwrap(), std::fs::read_to_string(out.join("summary.json")).unwrap());
+    assert!(summary.contains("\"policy_seed\": 0") && summary.contains("\"max_steps\": 100"), "{summary}");
+    assert!(summary.contains("\"imagination_metrics\": false") && summary.contains("\"instructions\": \"templates\""), "{summary}");
+    let refused = |result: Result<(ModelInfo, String), WireError>| -> String {
+        let e = result.unwrap_err().to_string();
+        assert_eq!(std::fs::read_to_string(out.join("episodes.jsonl")).unwrap(), before, "{e}");
+        e
+    };
+    let e = refused(evaluate_run(&url, settings(1, None), episodes(4), &out, false, true, 1).await);
+    assert!(e.starts_with("--resume: ") && e.contains("--policy-seed 0 (this run: 1)"), "{e}");
+    let capped = WireSettings { config: EvalConfig { max_steps: 50, ..EvalConfig::default() }, consensus: 3, ..settings(1, None) };
+    let e = refused(evaluate_run(&url, capped, episodes(4), &out, false, true, 0).await);
+    assert!(e.contains("--consensus 1 (this run: 3), --max-steps 100 (this run: 50)"), "{e}");
+    let e = refused(evaluate(&url, settings(1, None), episodes(4), &out, false).await);
+    assert!(e.contains("already holds episodes: pass --resume"), "{e}");
+    let (_, resumed) = evaluate_run(&url, settings(2, None), episodes(4), &out, false, true, 0).await.unwrap();
+    assert!(resumed.contains("\"episodes\": 4"), "{resumed}");
+    std::fs::remove_file(out.join("summary.json")).unwrap();
+    let before = std::fs::read_to_string(out.join("episodes.jsonl")).unwrap();
+    let err = evaluate_run(&url, settings(1, None), episodes(4), &out, false, true, 0).await.unwrap_err();
+    assert!(err.to_string().contains("summary.json") && err.to_string().contains("the 4 episodes recorded beside it"), "{err}");
+    assert_eq!(std::fs::read_to_string(out.join("episodes.jsonl")).unwrap(), before);
 }

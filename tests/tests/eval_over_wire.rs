@@ -130,6 +130,7 @@ fn check_consistent(out: &Path) -> Vec<EpisodeRecord> {
     let (_, on_disk) = summary(out);
     let mut recomputed = Summary::from_records(&on_disk.split, &on_disk.policy, on_disk.success_radius, &records);
     recomputed.model = on_disk.model.clone();
+    recomputed.settings = on_disk.settings.clone();
     assert_eq!(recomputed, on_disk);
     assert_eq!(on_disk.episodes, EPISODES);
     records
@@ -182,7 +183,8 @@ async fn the_summary_is_the_aggregate_of_the_episode_file() {
     assert_eq!(summary(&out).0, before);
     let other = run(eval_args(&url, &out, &["--denoising-steps", "3", "--action-voting", "--resume"]), &key).await;
     assert!(!other.status.success());
-    assert!(stderr(&other).contains("--resume") && stderr(&other).contains("3 steps"), "{}", stderr(&other));
+    assert!(stderr(&other).contains("--resume") && stderr(&other).contains("--denoising-steps 8 (this run: 3)"), "{}", stderr(&other));
+    assert!(stderr(&other).contains("--imagination-metrics true (this run: false)"), "{}", stderr(&other));
     assert_eq!(summary(&out).0, before);
     server.shutdown();
     server.wait().await.unwrap();
