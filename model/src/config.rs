@@ -83,8 +83,11 @@ fn default_model_type() -> String {
     "worldfly".into()
 }
 
-/// The whole model's hyper-parameters (`config.json`).
+/// The whole model's hyper-parameters (`config.json`). Unknown fields are
+/// refused: a misspelt flag (`"pooled_txt"`) would otherwise read as its
+/// default and the weights would load into another architecture.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct WorldFlyConfig {
     /// Always `"worldfly"` (HF `model_type`).
     #[serde(default = "default_model_type")]
@@ -435,9 +438,21 @@ impl WorldFlyConfig {
         if self.max_instruction_tokens < 2 {
             return Err(ModelError::config("max_instruction_tokens", "must be at least 2 (a piece and the EOS)"));
         }
-        if self.denoising_steps == 0 {
-            return Err(ModelError::config("denoising_steps", "must be at least 1"));
+        if self.denoising_steps == 0 || self.denoising_steps > crate::plan::MAX_DENOISING_STEPS {
+            return Err(ModelError::config(
+                "denoising_steps",
+                format!("must be in 1..={}, got {}", crate::plan::MAX_DENOISING_STEPS, self.denoising_steps),
+            ));
         }
+        if self.variant == Variant::WorldFly && !(1..=self.num_layers).contains(&self.coupling_every) {
+            // 0 or more than the layers would build no coupling block: the
+            // no-coupling ablation under the worldfly name.
+            return Err(ModelError::config(
+                "coupling_every",
+                format!("must be in 1..={} (num_layers) for the worldfly variant, got {}", self.num_layers, self.coupling_every),
+            ));
+        }
+        self.text.validate().map_err(|e| ModelError::config("text", e))?;
         if !self.action_noise_scale.is_finite() || self.action_noise_scale < 0.0 {
             return Err(ModelError::config("action_noise_scale", "must be a finite number >= 0"));
         }
@@ -549,5 +564,38 @@ mod tests {
         let mut cfg = WorldFlyConfig::tiny();
         cfg.latent_channels = 5;
         assert!(matches!(cfg.validate(), Err(ModelError::Config { field: "latent_channels", .. })));
+    }
+
+    /// Values that would build another architecture than named, or panic or
+    /// abort while building, are refused naming the field.
+    #[test]
+    fn out_of_range_values_are_refused() {
+        let field = |cfg: WorldFlyConfig| match cfg.validate() {
+            Err(ModelError::Config { field, .. }) => field,
+            other => panic!("expected a config error, got {other:?}"),
+        };
+        let tiny = WorldFlyConfig::tiny;
+        assert_eq!(field(WorldFlyConfig { coupling_every: 0, ..tiny() }), "coupling_every");
+        assert_eq!(field(WorldFlyConfig { coupling_every: tiny().num_layers + 1, ..tiny() }), "coupling_every");
+        // The ablation builds no coupling block whatever the value.
+        WorldFlyConfig { coupling_every: 0, ..tiny().with_variant(Variant::NoCoupling) }.validate().unwrap();
+        assert_eq!(field(WorldFlyConfig { denoising_steps: 1001, ..tiny() }), "denoising_steps");
+        assert_eq!(field(WorldFlyConfig { num_layers: 100_000_000_000, ..tiny() }), "num_layers");
+        assert_eq!(field(WorldFlyConfig { chunk_length: 1000, ..tiny() }), "chunk_length");
+        let mut cfg = tiny();
+        cfg.text.relative_attention_max_distance = cfg.text.relative_attention_num_buckets / 4;
+        assert_eq!(field(cfg), "text");
+        if let CodecConfig::ConvVae(c) = &tiny().codec {
+            let many = ConvVaeConfig { channel_multipliers: vec![1; 65], ..c.clone() };
+            assert!(many.validate().is_err(), "65 levels would overflow the downsample factor");
+        }
+    }
+
+    #[test]
+    fn a_misspelt_field_is_refused() {
+        let mut json = serde_json::to_value(WorldFlyConfig::tiny()).unwrap();
+        json.as_object_mut().unwrap().insert("pooled_txt".into(), true.into());
+        let err = serde_json::from_value::<WorldFlyConfig>(json).unwrap_err().to_string();
+        assert!(err.contains("pooled_txt"), "{err}");
     }
 }

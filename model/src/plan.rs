@@ -431,8 +431,21 @@ impl WorldFly {
                             "required: the model was trained with odometry_leg (the distance flown since the last turn)",
                         ))
                     }
-                    Some(_) => {}
+                    Some(o) => {
+                        // The server checks the wire message; a library caller
+                        // gets the same check: a NaN here would turn every
+                        // velocity NaN and every action into an invalid Stop.
+                        worldfly_proto::Odometry::from_wire(&o.to_wire(), "odometry")
+                            .map_err(|e| ModelError::input("odometry", format!("{}: {}", e.field, e.problem)))?;
+                    }
                 }
+            }
+            let rows = r.text.hidden.dims2().map(|(l, _)| l).unwrap_or(0);
+            if rows == 0 || rows != r.text.tokens {
+                return Err(ModelError::input(
+                    "instruction",
+                    format!("the embedding has {rows} rows for {} tokens (a TextEmbedding from another model?)", r.text.tokens),
+                ));
             }
             steps_of.push(s);
         }

@@ -90,8 +90,13 @@ fn plan_shapes_determinism_and_batching() {
     let text = model.encode_instruction("fly forward along the street and turn left").unwrap();
     let history = model.encode_frames(&a.frames).unwrap();
     let prepared = PreparedPlan { text, history, denoising_steps: Some(10), seed: 1, return_future_frames: false, odometry: None };
-    let p = model.plan_with(&[prepared]).unwrap();
+    let p = model.plan_with(std::slice::from_ref(&prepared)).unwrap();
     assert_eq!(vectors(&p[0]), vectors(o));
+    // An embedding whose token count disagrees with its rows is refused, not a panic.
+    let mut bad = prepared.clone();
+    bad.text.tokens += 3;
+    let err = model.plan_with(&[bad]).unwrap_err();
+    assert!(matches!(err, worldfly_model::ModelError::Input { field: "instruction", .. }), "{err}");
 }
 
 #[test]
@@ -124,6 +129,11 @@ fn an_odometry_conditioned_model_needs_odometry_and_plans_by_it() {
     let err = model.plan(std::slice::from_ref(&r)).unwrap_err();
     assert!(matches!(err, worldfly_model::ModelError::Input { field: "odometry", .. }), "{err}");
     let with = |distance_m: f32| PlanInput { odometry: Some(Odometry { distance_m, turned_deg: 90.0, leg_distance_m: None }), ..r.clone() };
+    // Values the server would refuse are refused by the library too.
+    for bad in [f32::NAN, -1.0, f32::INFINITY] {
+        let err = model.plan(&[with(bad)]).unwrap_err();
+        assert!(err.to_string().contains("odometry.distance_m"), "{bad}: {err}");
+    }
     let (near, far) = (model.plan(&[with(10.0)]).unwrap(), model.plan(&[with(150.0)]).unwrap());
     assert!(max_diff(&vectors(&near[0]), &vectors(&far[0])) > 1e-5);
     // In a batch each request keeps its own odometry.

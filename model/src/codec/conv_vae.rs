@@ -204,7 +204,8 @@ impl ConvVaeConfig {
                 return Err(ConvVaeConfigError::Zero(name));
             }
         }
-        if self.channel_multipliers.is_empty() || self.channel_multipliers.contains(&0) {
+        // At most 16 levels: the downsample factor 2^(levels - 1) must fit.
+        if self.channel_multipliers.is_empty() || self.channel_multipliers.len() > 16 || self.channel_multipliers.contains(&0) {
             return Err(ConvVaeConfigError::BadMultipliers);
         }
         let factor = self.downsample_factor();

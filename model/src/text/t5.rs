@@ -510,19 +510,39 @@ pub struct T5TextEncoder {
     cfg: T5Config,
 }
 
+impl T5Config {
+    /// Checks the values the encoder cannot run with, naming the field.
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        for (name, v) in [("num_layers", self.num_layers), ("num_heads", self.num_heads), ("d_model", self.d_model), ("d_kv", self.d_kv)] {
+            if v == 0 {
+                return Err(format!("{name} must be positive"));
+            }
+        }
+        if self.relative_attention_num_buckets < 4 {
+            return Err(format!("relative_attention_num_buckets must be at least 4, got {}", self.relative_attention_num_buckets));
+        }
+        // Beyond the exact buckets (a quarter of them) positions are
+        // bucketed by log(n / max_exact) / log(max_distance / max_exact):
+        // the denominator must be positive.
+        let max_exact = self.relative_attention_num_buckets / 4;
+        if self.relative_attention_max_distance <= max_exact {
+            return Err(format!(
+                "relative_attention_max_distance {} must exceed relative_attention_num_buckets / 4 = {max_exact}",
+                self.relative_attention_max_distance
+            ));
+        }
+        Ok(())
+    }
+}
+
 impl T5TextEncoder {
     /// Builds the encoder under `vb` with transformers' `T5EncoderModel` names.
     ///
     /// The embedding is read from `shared.weight`, or from `encoder.embed_tokens.weight`
     /// when a checkpoint stores only that name of the tied pair.
     pub fn new(cfg: &T5Config, vb: VarBuilder) -> Result<Self> {
-        if cfg.num_layers == 0 || cfg.num_heads == 0 || cfg.d_model == 0 || cfg.d_kv == 0 {
-            candle_core::bail!(
-                "T5Config: num_layers, num_heads, d_model and d_kv must be positive"
-            );
-        }
-        if cfg.relative_attention_num_buckets < 4 {
-            candle_core::bail!("T5Config: relative_attention_num_buckets must be at least 4");
+        if let Err(e) = cfg.validate() {
+            candle_core::bail!("T5Config: {e}");
         }
         let emb_vb = if !vb.contains_tensor("shared.weight")
             && vb.contains_tensor("encoder.embed_tokens.weight")

@@ -178,6 +178,17 @@ impl DualBranchConfig {
         if self.latent_channels == 0 {
             return bad("latent_channels", "must be at least 1".into());
         }
+        // Upper bounds far above any real model, so that a corrupt config
+        // is an error rather than an allocation that aborts the process.
+        for (field, value, cap) in [
+            ("num_layers", self.num_layers, 1024),
+            ("history_length", self.history_length, 64),
+            ("chunk_length", self.chunk_length, 64),
+        ] {
+            if value > cap {
+                return bad(field, format!("{value} is above the limit of {cap}"));
+            }
+        }
         if self.num_layers == 0 {
             return bad("num_layers", "must be at least 1".into());
         }
