@@ -2,7 +2,10 @@
 # worldfly-server, CPU image.
 #
 #   docker build -f deploy/Dockerfile -t worldfly-server .        (from the repo root)
-#   docker run --rm -p 50051:50051 -p 9464:9464 worldfly-server
+#   docker run --rm -p 127.0.0.1:50051:50051 -p 127.0.0.1:9464:9464 worldfly-server
+#
+# (127.0.0.1: the server has no authentication; publish it beyond the host only
+# behind a proxy or network policy that does.)
 #
 # The bundled model (models/worldfly-small, written by the trainer) is copied
 # into the image at /opt/worldfly/models/worldfly-small and is the default.
@@ -27,7 +30,11 @@ ARG GRPC_HEALTH_PROBE_VERSION=v0.4.37
 # SHA-256 of grpc_health_probe-linux-amd64 for the version above; other
 # architectures must pass their asset's checksum with --build-arg.
 ARG GRPC_HEALTH_PROBE_SHA256=8302d54fc41d4ffbfea6871b6a04584265d5eabbe738aee2966f9a574b6f17d1
+# sim-client's plots (plotters' ttf feature) link fontconfig and freetype.
 RUN set -eux; \
+    apt-get update; \
+    apt-get install -y --no-install-recommends libfontconfig1-dev; \
+    rm -rf /var/lib/apt/lists/*; \
     curl -fsSL -o /usr/local/bin/grpc_health_probe \
       "https://github.com/grpc-ecosystem/grpc-health-probe/releases/download/${GRPC_HEALTH_PROBE_VERSION}/grpc_health_probe-linux-${TARGETARCH}"; \
     echo "${GRPC_HEALTH_PROBE_SHA256}  /usr/local/bin/grpc_health_probe" | sha256sum -c -; \
@@ -47,7 +54,8 @@ FROM debian:bookworm-slim AS runtime
 ARG MODEL_DIR=models/worldfly-small
 RUN set -eux; \
     apt-get update; \
-    apt-get install -y --no-install-recommends ca-certificates; \
+    # fontconfig + a font: the bundled sim-client draws its plots' labels.
+    apt-get install -y --no-install-recommends ca-certificates libfontconfig1 fonts-dejavu-core; \
     rm -rf /var/lib/apt/lists/*; \
     groupadd --system --gid 10001 worldfly; \
     useradd --system --uid 10001 --gid worldfly --home-dir /opt/worldfly --shell /usr/sbin/nologin worldfly

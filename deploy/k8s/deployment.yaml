@@ -62,6 +62,10 @@ spec:
               value: "16"
             - name: WORLDFLY_LOG_FORMAT
               value: "json"
+            # The CUDA driver's JIT cache under the writable /tmp (the root
+            # filesystem is read-only).
+            - name: CUDA_CACHE_PATH
+              value: "/tmp/nv"
             # Planner calls need `authorization: Bearer <key>`; health stays
             # open for the probes below. Create the Secret with:
             #   kubectl create secret generic worldfly-api-key --from-literal=api-key="$(openssl rand -hex 32)"
@@ -132,6 +136,11 @@ spec:
         # - name: models
         #   persistentVolumeClaim:
         #     claimName: worldfly-models
+      # The image's kernels target one compute capability (CUDA_COMPUTE_CAP
+      # in deploy/Dockerfile.cuda, default 90); pin to matching GPUs on a
+      # mixed cluster, e.g.:
+      # nodeSelector:
+      #   nvidia.com/gpu.product: NVIDIA-H100-80GB-HBM3
       tolerations:
         - key: nvidia.com/gpu
           operator: Exists

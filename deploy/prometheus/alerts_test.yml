@@ -11,6 +11,10 @@ tests:
       - series: 'up{job="worldfly-server", instance="b:9464"}'
         values: '1x5'
     alert_rule_test:
+      # Down since 0m: pending, not yet firing (`for: 1m`).
+      - eval_time: 0m
+        alertname: WorldFlyTargetDown
+        exp_alerts: []
       - eval_time: 3m
         alertname: WorldFlyTargetDown
         exp_alerts:
@@ -82,6 +86,10 @@ tests:
       - series: 'worldfly_requests_total{job="worldfly-server", instance="b:9464", code="InvalidArgument"}'
         values: '0+50x10'
     alert_rule_test:
+      # Above 5% since 1m (the first rate): pending until `for: 5m` has passed.
+      - eval_time: 4m
+        alertname: WorldFlyErrorRateHigh
+        exp_alerts: []
       - eval_time: 8m
         alertname: WorldFlyErrorRateHigh
         exp_alerts:

@@ -22,6 +22,12 @@ MODEL="${MODEL:-models/worldfly-small}"
 cargo build --release --locked -p worldfly-server -p worldfly-sim-client
 
 mkdir -p "$OUT"
+# Another Planner already on the port would answer the health check below and
+# be evaluated in place of this model (ours would fail to bind and exit).
+if target/release/worldfly-health --server "http://127.0.0.1:$PORT" --wait 0 >/dev/null 2>&1; then
+    echo "main-job: a Planner server already answers on port $PORT; stop it or set PORT=" >&2
+    exit 1
+fi
 target/release/worldfly-server --model "$MODEL" --addr "127.0.0.1:$PORT" \
     --metrics-addr "127.0.0.1:$METRICS_PORT" >"$OUT/server.log" 2>&1 &
 SERVER_PID=$!
@@ -41,7 +47,19 @@ trap stop_all EXIT
 trap 'exit 130' INT
 trap 'exit 143' TERM
 
-if ! target/release/worldfly-health --server "http://127.0.0.1:$PORT" --wait 300; then
+# Ready = our server process is still running and health says SERVING.
+ready=0
+for _ in $(seq 300); do
+    if ! kill -0 "$SERVER_PID" 2>/dev/null; then
+        break
+    fi
+    if target/release/worldfly-health --server "http://127.0.0.1:$PORT" --wait 0 >/dev/null 2>&1; then
+        kill -0 "$SERVER_PID" 2>/dev/null && ready=1
+        break
+    fi
+    sleep 1
+done
+if [ "$ready" != 1 ]; then
     echo "main-job: the server did not become ready; its log ($OUT/server.log):" >&2
     tail -n 20 "$OUT/server.log" >&2
     exit 1

@@ -775,7 +775,7 @@ mod tests {
             eps.push(e);
         }
         let lookup = |_: &Episode| Some((kin, None));
-        let run = EvalRun { split: "easy", episode_seed: 0, policy_seed: None, config: EvalConfig::default(), out_dir: Some(dir.path()), resume: false, progress: None };
+        let run = easy_run(dir.path(), false);
         let full = run_split(&run, &mut ExpertPolicy::default(), &eps, &lookup).unwrap();
         assert_eq!(full.episodes, 4);
         assert_eq!(full.sr, 1.0);
@@ -833,7 +833,7 @@ mod tests {
             .map(|k| Episode { id: format!("easy-{k:04}"), ..episode(vec![Primitive::Forward9m, Primitive::Stop], [18.0, 0.0, 10.0]) })
             .collect();
         let lookup = |_: &Episode| Some((kin, None));
-        let run = EvalRun { split: "easy", episode_seed: 0, policy_seed: None, config: EvalConfig::default(), out_dir: Some(dir.path()), resume: false, progress: None };
+        let run = easy_run(dir.path(), false);
         let mut policy = Peeking(dir.path(), ExpertPolicy::default(), Vec::new());
         let last = run_split(&run, &mut policy, &eps, &lookup).unwrap();
         let records = read_records(&dir.path().join("episodes.jsonl")).unwrap();
@@ -850,6 +850,11 @@ mod tests {
         assert!(on_disk.intervals.is_some());
         assert_eq!(on_disk, Summary { settings, ..Summary::from_records("easy", "expert", run.config.success_radius, &records) });
         assert_eq!(on_disk, last);
+    }
+
+    /// A TEST-EASY run (seed 0, default settings, no progress) writing to `out`.
+    fn easy_run(out: &Path, resume: bool) -> EvalRun<'_> {
+        EvalRun { split: "easy", episode_seed: 0, policy_seed: None, config: EvalConfig::default(), out_dir: Some(out), resume, progress: None }
     }
 
     /// Four episodes `easy-0000..3` the expert flies in 3 steps.
@@ -917,7 +922,7 @@ mod tests {
         let lookup = |_: &Episode| Some((kin, None));
         let eps = four_episodes();
         let out = dir.path().join("run");
-        let run = EvalRun { split: "easy", episode_seed: 0, policy_seed: None, config: EvalConfig::default(), out_dir: Some(&out), resume: true, progress: None };
+        let run = easy_run(&out, true);
         assert_eq!(run_split(&run, &mut ExpertPolicy::default(), &eps[..2], &lookup).unwrap().episodes, 2, "nothing there: a fresh start");
         let summary_path = out.join("summary.json");
         std::fs::remove_file(&summary_path).unwrap();
@@ -938,7 +943,7 @@ mod tests {
         let kin = Kinematics::new(&world, 1.0);
         let lookup = |_: &Episode| Some((kin, None));
         let eps = four_episodes();
-        let run = EvalRun { split: "easy", episode_seed: 0, policy_seed: None, config: EvalConfig::default(), out_dir: Some(dir.path()), resume: false, progress: None };
+        let run = easy_run(dir.path(), false);
         // An empty file (a run killed before its first episode) is no loss.
         std::fs::write(dir.path().join("episodes.jsonl"), "").unwrap();
         run_split(&run, &mut ExpertPolicy::default(), &eps[..2], &lookup).unwrap();
@@ -974,7 +979,7 @@ mod tests {
         let kin = Kinematics::new(&world, 1.0);
         let lookup = |_: &Episode| Some((kin, None));
         let eps = four_episodes();
-        let run = EvalRun { split: "easy", episode_seed: 0, policy_seed: None, config: EvalConfig::default(), out_dir: Some(dir.path()), resume: false, progress: None };
+        let run = easy_run(dir.path(), false);
         run_split(&run, &mut ExpertPolicy::default(), &eps[..2], &lookup).unwrap();
         let path = dir.path().join("episodes.jsonl");
         let text = std::fs::read_to_string(&path).unwrap();
@@ -1004,7 +1009,7 @@ mod tests {
         let world = Boxes(vec![]);
         let kin = Kinematics::new(&world, 1.0);
         let lookup = |_: &Episode| Some((kin, None));
-        let run = EvalRun { split: "easy", episode_seed: 0, policy_seed: None, config: EvalConfig::default(), out_dir: Some(dir.path()), resume: true, progress: None };
+        let run = easy_run(dir.path(), true);
         let err = run_split(&run, &mut ExpertPolicy::default(), &four_episodes(), &lookup).unwrap_err();
         assert!(matches!(err, EvalError::Locked { .. }), "{err}");
         let e = err.to_string();
