@@ -235,7 +235,11 @@ fn install_model(loaded: engine::Loaded, args: &ServerArgs, state: &ReadyState) 
 pub fn init_logging(format: args::LogFormat) {
     use tracing_subscriber::{fmt, EnvFilter};
     let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
-    let builder = fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    // Colour codes only on a terminal: redirected to a file (main-job.sh's
+    // server.log, systemd's journal) they are noise around every field.
+    use std::io::IsTerminal;
+    let ansi = std::io::stderr().is_terminal();
+    let builder = fmt().with_env_filter(filter).with_writer(std::io::stderr).with_ansi(ansi);
     let _ = match format {
         args::LogFormat::Text => builder.try_init(),
         args::LogFormat::Json => builder.json().flatten_event(true).with_current_span(true).try_init(),
