@@ -4,8 +4,9 @@
 #   docker build -f deploy/Dockerfile -t worldfly-server .        (from the repo root)
 #   docker run --rm -p 127.0.0.1:50051:50051 -p 127.0.0.1:9464:9464 worldfly-server
 #
-# (127.0.0.1: the server has no authentication; publish it beyond the host only
-# behind a proxy or network policy that does.)
+# (127.0.0.1: without WORLDFLY_API_KEY, Plan and Info are unauthenticated and
+# /metrics is always open; publish beyond the host only with a key set, behind
+# a proxy or network policy.)
 #
 # The bundled model (models/worldfly-small, written by the trainer) is copied
 # into the image at /opt/worldfly/models/worldfly-small and is the default.

@@ -62,7 +62,7 @@ done
 if [ "$ready" != 1 ]; then
     echo "main-job: the server did not become ready; its log ($OUT/server.log):" >&2
     # (the log's end, without a RUST_BACKTRACE=1 stack trace after the error)
-    sed '/^Stack backtrace:/q' "$OUT/server.log" | tail -n 20 >&2
+    sed -n '/^[Ss]tack backtrace:/q;p' "$OUT/server.log" | tail -n 20 >&2
     exit 1
 fi
 

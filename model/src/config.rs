@@ -444,7 +444,9 @@ impl WorldFlyConfig {
                 format!("must be in 1..={}, got {}", crate::plan::MAX_DENOISING_STEPS, self.denoising_steps),
             ));
         }
-        if self.variant == Variant::WorldFly && !(1..=self.num_layers).contains(&self.coupling_every) {
+        // num_layers = 0 is num_layers' error, not coupling_every's (checked
+        // in full by the dual-branch validation below).
+        if self.variant == Variant::WorldFly && self.num_layers > 0 && !(1..=self.num_layers).contains(&self.coupling_every) {
             // 0 or more than the layers would build no coupling block: the
             // no-coupling ablation under the worldfly name.
             return Err(ModelError::config(
@@ -581,6 +583,7 @@ mod tests {
         WorldFlyConfig { coupling_every: 0, ..tiny().with_variant(Variant::NoCoupling) }.validate().unwrap();
         assert_eq!(field(WorldFlyConfig { denoising_steps: 1001, ..tiny() }), "denoising_steps");
         assert_eq!(field(WorldFlyConfig { num_layers: 100_000_000_000, ..tiny() }), "num_layers");
+        assert_eq!(field(WorldFlyConfig { num_layers: 0, ..tiny() }), "num_layers");
         assert_eq!(field(WorldFlyConfig { chunk_length: 1000, ..tiny() }), "chunk_length");
         let mut cfg = tiny();
         cfg.text.relative_attention_max_distance = cfg.text.relative_attention_num_buckets / 4;
