@@ -9,9 +9,10 @@
 //! maps every `*.safetensors` weight file it finds, so both layouts load the
 //! same way.
 
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
 
 use candle_core::{DType, Device, Shape, Tensor, Var};
 use candle_nn::init::NormalOrUniform;
@@ -98,6 +99,70 @@ pub fn weight_files(dir: &Path) -> Result<Vec<PathBuf>, ModelError> {
         files.push(vae);
     }
     Ok(files)
+}
+
+/// The tensor names a [`mmap_tracked_var_builder`] was asked for, against
+/// every name its files hold.
+pub struct ReadTracker {
+    stored: Vec<String>,
+    read: Arc<Mutex<HashSet<String>>>,
+}
+
+impl ReadTracker {
+    /// The stored tensors nothing has read so far, sorted. After a model is
+    /// built, a non-empty list means the weights were written for another
+    /// architecture than the config describes (e.g. `"variant":
+    /// "no-coupling"` over WorldFly weights would load and silently drop the
+    /// coupling blocks).
+    pub fn unread(&self) -> Vec<String> {
+        let read = self.read.lock().map(|r| r.clone()).unwrap_or_default();
+        let mut unread: Vec<String> = self.stored.iter().filter(|n| !read.contains(*n)).cloned().collect();
+        unread.sort();
+        unread
+    }
+}
+
+/// Memory-mapped safetensors that record which tensors were read.
+struct TrackedSafetensors {
+    inner: candle_core::safetensors::MmapedSafetensors,
+    read: Arc<Mutex<HashSet<String>>>,
+}
+
+impl TrackedSafetensors {
+    fn mark(&self, name: &str) {
+        if let Ok(mut read) = self.read.lock() {
+            read.insert(name.to_string());
+        }
+    }
+}
+
+impl SimpleBackend for TrackedSafetensors {
+    fn get(&self, s: Shape, name: &str, h: Init, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+        self.mark(name);
+        SimpleBackend::get(&self.inner, s, name, h, dtype, dev)
+    }
+
+    fn get_unchecked(&self, name: &str, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+        self.mark(name);
+        SimpleBackend::get_unchecked(&self.inner, name, dtype, dev)
+    }
+
+    fn contains_tensor(&self, name: &str) -> bool {
+        SimpleBackend::contains_tensor(&self.inner, name)
+    }
+}
+
+/// [`mmap_var_builder`] that also reports which stored tensors were read
+/// (see [`ReadTracker::unread`]).
+pub fn mmap_tracked_var_builder(files: &[PathBuf], device: &Device) -> Result<(VarBuilder<'static>, ReadTracker), ModelError> {
+    let first = files.first().cloned().unwrap_or_default();
+    // SAFETY: as in `mmap_var_builder`: read-only maps of immutable files.
+    let inner = unsafe { candle_core::safetensors::MmapedSafetensors::multi(files) }.map_err(|e| ModelError::file(&first, e))?;
+    let stored = inner.tensors().into_iter().map(|(name, _)| name).collect();
+    let read = Arc::new(Mutex::new(HashSet::new()));
+    let backend = TrackedSafetensors { inner, read: Arc::clone(&read) };
+    let vb = VarBuilder::from_backend(Box::new(backend), DType::F32, device.clone());
+    Ok((vb, ReadTracker { stored, read }))
 }
 
 /// Memory-maps weight files into a `VarBuilder` (f32).

@@ -180,16 +180,43 @@ fn ms(since: Instant) -> f64 {
 impl WorldFly {
     /// Loads a model directory: `config.json`, `tokenizer.json`,
     /// `model.safetensors` (+ optional `vae.safetensors`), memory-mapped.
+    /// Every stored tensor must be part of the model `config.json` describes
+    /// (an imported LTX VAE's excepted): leftovers mean config and weights
+    /// belong to different models, an error naming the weights file.
     pub fn load(dir: &Path, device: &Device) -> Result<Self, ModelError> {
         let cfg = WorldFlyConfig::from_file(&dir.join(CONFIG_FILE))?;
         let tok_path = dir.join(TOKENIZER_FILE);
         let tokenizer = InstructionTokenizer::from_file(&tok_path).map_err(|e| ModelError::file(&tok_path, e))?;
         let files = checkpoint::weight_files(dir)?;
-        let vb = checkpoint::mmap_var_builder(&files, device)?;
-        Self::build(cfg, tokenizer, vb, device).map_err(|e| match e {
+        let (vb, tracker) = checkpoint::mmap_tracked_var_builder(&files, device)?;
+        let model = Self::build(cfg, tokenizer, vb, device).map_err(|e| match e {
             ModelError::Candle(err) => ModelError::file(dir.join(checkpoint::MODEL_WEIGHTS), err),
             other => other,
-        })
+        })?;
+        // Every stored tensor must have a place in the model the config
+        // describes: a tensor left over means config and weights disagree
+        // (a wrong variant, coupling_every or num_layers that still builds).
+        // An imported diffusers LTX VAE is exempt: its file is a third
+        // party's, and a checkpoint may carry tensors the single-frame port
+        // has no use for.
+        let third_party = match &model.cfg.codec {
+            CodecConfig::LtxVideo(_) => Some(format!("{LTX_VAE_PREFIX}.")),
+            CodecConfig::ConvVae(_) => None,
+        };
+        let unread: Vec<String> =
+            tracker.unread().into_iter().filter(|n| third_party.as_ref().is_none_or(|p| !n.starts_with(p.as_str()))).collect();
+        if !unread.is_empty() {
+            let shown: Vec<&str> = unread.iter().take(3).map(String::as_str).collect();
+            return Err(ModelError::file(
+                dir.join(checkpoint::MODEL_WEIGHTS),
+                format!(
+                    "{} stored tensors are not part of the model config.json describes (e.g. {}): the config and the weights belong to different models",
+                    unread.len(),
+                    shown.join(", ")
+                ),
+            ));
+        }
+        Ok(model)
     }
 
     /// Builds every part from `vb` (`text.*`, `vae.*`, `transformer.*`). With a

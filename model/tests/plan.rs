@@ -163,6 +163,26 @@ fn a_leg_odometry_model_needs_the_leg_distance_and_plans_by_it() {
     assert!(err.to_string().contains("odometry_leg"), "{err}");
 }
 
+/// A config that still builds but describes another model than the weights
+/// (WorldFly weights under `"variant": "no-coupling"`, or with fewer layers)
+/// is refused naming the weights file, instead of dropping tensors silently.
+#[test]
+fn weights_the_config_does_not_use_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = WorldFlyConfig::tiny();
+    WorldFly::random_init(cfg.clone(), tokenizer(), &Device::Cpu, 3).unwrap().save(dir.path()).unwrap();
+    WorldFly::load(dir.path(), &Device::Cpu).unwrap();
+    let config = dir.path().join("config.json");
+    let original = std::fs::read_to_string(&config).unwrap();
+    for other in [cfg.clone().with_variant(Variant::NoCoupling), cfg.clone().with_variant(Variant::ActionOnly)] {
+        std::fs::write(&config, serde_json::to_string(&other).unwrap()).unwrap();
+        let err = WorldFly::load(dir.path(), &Device::Cpu).err().expect("a mismatched config must not load").to_string();
+        assert!(err.contains("model.safetensors") && err.contains("not part of the model"), "{}: {err}", other.variant);
+    }
+    std::fs::write(&config, original).unwrap();
+    WorldFly::load(dir.path(), &Device::Cpu).unwrap();
+}
+
 #[test]
 fn save_then_load_gives_identical_plans_for_every_variant() {
     for variant in [Variant::WorldFly, Variant::NoCoupling, Variant::ActionOnly] {
