@@ -36,14 +36,14 @@ impl Interceptor for ApiKeyAuth {
     fn call(&mut self, request: Request<()>) -> Result<Request<()>, Status> {
         let Some(expected) = &self.expected else { return Ok(request) };
         let header = request.metadata().get("authorization").ok_or_else(|| {
-            metrics::counter!("worldfly_requests_total", "code" => "Unauthenticated").increment(1);
+            metrics::counter!(crate::metrics::REQUESTS_TOTAL, "code" => "Unauthenticated").increment(1);
             Status::unauthenticated("missing `authorization: Bearer <key>` metadata")
         })?;
         let presented = header.as_bytes().strip_prefix(b"Bearer ").unwrap_or(b"");
         if constant_time_eq(presented, expected) {
             Ok(request)
         } else {
-            metrics::counter!("worldfly_requests_total", "code" => "Unauthenticated").increment(1);
+            metrics::counter!(crate::metrics::REQUESTS_TOTAL, "code" => "Unauthenticated").increment(1);
             Err(Status::unauthenticated("invalid API key"))
         }
     }

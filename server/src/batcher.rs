@@ -21,9 +21,10 @@ use std::{
 };
 
 use image::RgbImage;
-use tokio::sync::oneshot;
+use tokio::sync::{oneshot, OwnedSemaphorePermit, Semaphore};
 
-use crate::{error::PlanError, metrics::ms, validate::PlanJob};
+use crate::metrics::{self as m, ms};
+use crate::{error::PlanError, validate::PlanJob};
 
 /// The model, as the batcher sees it.
 pub trait Backend: Send + 'static {
@@ -108,7 +109,7 @@ impl Pending {
 
     /// Drop this job: count it, and tell a client still listening why.
     fn drop_for(self, reason: DropReason, now: Instant) {
-        metrics::counter!("worldfly_dropped_total", "reason" => reason.label()).increment(1);
+        metrics::counter!(m::DROPPED_TOTAL, "reason" => reason.label()).increment(1);
         if reason == DropReason::Deadline {
             let waited_ms = ms(now - self.enqueued);
             let _ = self.reply.send(Reply {
@@ -161,6 +162,12 @@ impl Shared {
 #[derive(Clone)]
 pub struct Batcher {
     shared: Arc<Shared>,
+    /// Plans admitted and not yet answered: the queue's capacity plus what
+    /// the model workers compute at once. Taken ([`Batcher::admit`]) before
+    /// a request's frames are decoded, so that a flood of large requests is
+    /// refused before it costs decoding memory and CPU (the queue bound in
+    /// [`Batcher::submit`] applies only after decoding).
+    admission: Arc<Semaphore>,
 }
 
 impl Batcher {
@@ -176,6 +183,8 @@ impl Batcher {
             wake: Condvar::new(),
             config,
         });
+        let in_flight = shared.config.max_queue.saturating_add(shared.config.max_batch_size.saturating_mul(backends.len()));
+        let admission = Arc::new(Semaphore::new(in_flight));
         let mut handles = Vec::with_capacity(backends.len());
         for (i, backend) in backends.into_iter().enumerate() {
             let worker_shared = shared.clone();
@@ -185,7 +194,13 @@ impl Batcher {
                     .spawn(move || run_worker(worker_shared, backend))?,
             );
         }
-        Ok((Batcher { shared }, handles))
+        Ok((Batcher { shared, admission }, handles))
+    }
+
+    /// Admit one Plan until the returned permit is dropped; `QueueFull`
+    /// when as many are in flight as the queue and the workers hold.
+    pub fn admit(&self) -> Result<OwnedSemaphorePermit, PlanError> {
+        self.admission.clone().try_acquire_owned().map_err(|_| PlanError::QueueFull { capacity: self.shared.config.max_queue })
     }
 
     /// Queue a job. Fails at once with `QueueFull` when `max_queue` jobs are
@@ -203,7 +218,7 @@ impl Batcher {
             return Err(PlanError::QueueFull { capacity: self.shared.config.max_queue });
         }
         state.queue.push_back(Pending { job, enqueued: Instant::now(), deadline, reply: tx });
-        metrics::gauge!("worldfly_queue_depth").set(state.queue.len() as f64);
+        metrics::gauge!(m::QUEUE_DEPTH).set(state.queue.len() as f64);
         drop(state);
         self.shared.wake.notify_all();
         Ok(rx)
@@ -254,7 +269,7 @@ fn next_batch(shared: &Shared) -> Option<Vec<Pending>> {
                 }
             }
             state.queue = rest;
-            metrics::gauge!("worldfly_queue_depth").set(state.queue.len() as f64);
+            metrics::gauge!(m::QUEUE_DEPTH).set(state.queue.len() as f64);
             if batch.is_empty() {
                 // Another worker took these jobs while this one waited.
                 continue;
@@ -284,7 +299,7 @@ fn run_worker<B: Backend>(shared: Arc<Shared>, mut backend: B) {
         }
         let jobs: Vec<PlanJob> = live.iter().map(|p| p.job.clone()).collect();
         let batch_size = jobs.len();
-        metrics::histogram!("worldfly_batch_size").record(batch_size as f64);
+        metrics::histogram!(m::BATCH_SIZE).record(batch_size as f64);
         let compute_started = Instant::now();
         let outcome = std::panic::catch_unwind(AssertUnwindSafe(|| backend.run_batch(&jobs)));
         let batch_compute_ms = ms(compute_started.elapsed());
@@ -301,7 +316,7 @@ fn run_worker<B: Backend>(shared: Arc<Shared>, mut backend: B) {
         };
         for (p, result) in live.into_iter().zip(results.drain(..)) {
             let queue_ms = ms(started - p.enqueued);
-            metrics::histogram!("worldfly_queue_duration_seconds").record(queue_ms / 1e3);
+            metrics::histogram!(m::QUEUE_DURATION).record(queue_ms / 1e3);
             let _ = p.reply.send(Reply { result, queue_ms, batch_size, batch_compute_ms });
         }
     }

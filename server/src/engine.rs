@@ -178,9 +178,9 @@ pub fn parse_device(spec: &str) -> anyhow::Result<Device> {
 
 /// Load the model directory named by `--model`, then warm it up with one
 /// Plan (so the first real request does not pay for lazy initialisation).
+/// `args` are checked by the caller ([`crate::start`] runs
+/// [`ServerArgs::check`] before it binds).
 pub fn load(args: &ServerArgs) -> anyhow::Result<Loaded> {
-    // `start` checked them already; benches and tests call `load` directly.
-    args.check()?;
     let device = parse_device(&args.device)?;
     let dir = &args.model;
     if !dir.is_dir() {

@@ -224,10 +224,8 @@ fn install_model(loaded: engine::Loaded, args: &ServerArgs, state: &ReadyState) 
         max_queue: args.max_queue,
         batch_wait: Duration::from_millis(args.batch_wait_ms),
     };
-    let workers = backends.len();
-    let in_flight = args.max_queue.saturating_add(args.max_batch_size.saturating_mul(workers));
     let (batcher, _threads) = Batcher::start(backends, config).map_err(|e| format!("starting the model threads: {e}"))?;
-    state.set(batcher, limits, info, in_flight);
+    state.set(batcher, limits, info);
     Ok(())
 }
 

@@ -8,7 +8,6 @@ use std::{
     time::{Duration, Instant},
 };
 
-use tokio::sync::Semaphore;
 use tonic::{Request, Response, Status};
 use tracing::Instrument;
 use worldfly_proto::{
@@ -32,12 +31,6 @@ struct Ready {
     batcher: Batcher,
     limits: Arc<Limits>,
     info: InfoResponse,
-    /// Plans admitted and not yet answered: the queue's capacity plus what
-    /// the model workers compute at once. Taken before a request's frames
-    /// are decoded, so that a flood of large requests is refused before it
-    /// costs decoding memory and CPU (the batcher's own queue bound applies
-    /// only after decoding).
-    admission: Arc<Semaphore>,
 }
 
 /// Shared between the service and the lifecycle code in `lib.rs`: empty while
@@ -50,11 +43,9 @@ pub struct ReadyState {
 }
 
 impl ReadyState {
-    /// Publish the loaded model; `in_flight` is the most Plans admitted at
-    /// once (see [`Ready::admission`]).
-    pub fn set(&self, batcher: Batcher, limits: Limits, info: InfoResponse, in_flight: usize) {
-        let admission = Arc::new(Semaphore::new(in_flight.max(1)));
-        let _ = self.ready.set(Ready { batcher, limits: Arc::new(limits), info, admission });
+    /// Publish the loaded model.
+    pub fn set(&self, batcher: Batcher, limits: Limits, info: InfoResponse) {
+        let _ = self.ready.set(Ready { batcher, limits: Arc::new(limits), info });
     }
 
     pub fn begin_drain(&self) {
@@ -87,11 +78,7 @@ impl PlannerService {
 
     async fn plan_inner(&self, request: PlanRequest, received: Instant, deadline: Option<Instant>) -> Result<PlanResponse, PlanError> {
         let ready = self.state.get()?;
-        let _admitted = ready
-            .admission
-            .clone()
-            .try_acquire_owned()
-            .map_err(|_| PlanError::QueueFull { capacity: ready.batcher.config().max_queue })?;
+        let _admitted = ready.batcher.admit()?;
         let limits = ready.limits.clone();
         // PNG/JPEG decoding and resizing are CPU work: keep them off the runtime's workers.
         let job = tokio::task::spawn_blocking(move || validate(request, &limits))
@@ -173,14 +160,15 @@ impl Planner for PlannerService {
         // (validation refuses the request otherwise).
         let logged_id = if validate::episode_id_problem(&request.episode_id).is_none() { request.episode_id.as_str() } else { "<invalid>" };
         let span = tracing::info_span!("plan", episode_id = %logged_id, step = request.step);
-        let outcome = RecordOnDrop::new(received);
+        let mut outcome = RecordOnDrop { received, code: tonic::Code::Cancelled };
         let result = self.plan_inner(request, received, deadline).instrument(span.clone()).await;
         let elapsed = received.elapsed();
         let code = match &result {
             Ok(_) => tonic::Code::Ok,
             Err(e) => e.code(),
         };
-        outcome.record(code);
+        outcome.code = code;
+        drop(outcome);
         span.in_scope(|| match &result {
             Ok(r) => tracing::info!(total_ms = ms(elapsed), batch = r.timing.as_ref().map(|t| t.batch_size), "plan ok"),
             Err(e) => tracing::warn!(code = ?code, error = %e, "plan failed"),
@@ -203,30 +191,14 @@ impl Planner for PlannerService {
 /// every Plan that reached the service.
 struct RecordOnDrop {
     received: Instant,
-    recorded: bool,
-}
-
-impl RecordOnDrop {
-    fn new(received: Instant) -> Self {
-        RecordOnDrop { received, recorded: false }
-    }
-
-    fn record(mut self, code: tonic::Code) {
-        self.emit(code);
-    }
-
-    fn emit(&mut self, code: tonic::Code) {
-        self.recorded = true;
-        metrics::counter!(m::REQUESTS_TOTAL, "code" => format!("{code:?}")).increment(1);
-        metrics::histogram!(m::PLAN_DURATION).record(self.received.elapsed().as_secs_f64());
-    }
+    /// CANCELLED until the call sets its own code.
+    code: tonic::Code,
 }
 
 impl Drop for RecordOnDrop {
     fn drop(&mut self) {
-        if !self.recorded {
-            self.emit(tonic::Code::Cancelled);
-        }
+        metrics::counter!(m::REQUESTS_TOTAL, "code" => format!("{:?}", self.code)).increment(1);
+        metrics::histogram!(m::PLAN_DURATION).record(self.received.elapsed().as_secs_f64());
     }
 }
 
