@@ -115,8 +115,10 @@ impl ReadTracker {
     /// "no-coupling"` over WorldFly weights would load and silently drop the
     /// coupling blocks).
     pub fn unread(&self) -> Vec<String> {
-        let read = self.read.lock().map(|r| r.clone()).unwrap_or_default();
-        let mut unread: Vec<String> = self.stored.iter().filter(|n| !read.contains(*n)).cloned().collect();
+        // A poisoned lock (a panic while reading) counts every tensor unread.
+        let read = self.read.lock().ok();
+        let mut unread: Vec<String> =
+            self.stored.iter().filter(|n| !read.as_ref().is_some_and(|r| r.contains(*n))).cloned().collect();
         unread.sort();
         unread
     }
@@ -152,11 +154,12 @@ impl SimpleBackend for TrackedSafetensors {
     }
 }
 
-/// [`mmap_var_builder`] that also reports which stored tensors were read
-/// (see [`ReadTracker::unread`]).
+/// Memory-maps weight files into a `VarBuilder` (f32) that reports which
+/// stored tensors were read (see [`ReadTracker::unread`]).
 pub fn mmap_tracked_var_builder(files: &[PathBuf], device: &Device) -> Result<(VarBuilder<'static>, ReadTracker), ModelError> {
     let first = files.first().cloned().unwrap_or_default();
-    // SAFETY: as in `mmap_var_builder`: read-only maps of immutable files.
+    // SAFETY: the files are mapped read-only; model directories are immutable
+    // once written (the trainer writes new ones atomically, never in place).
     let inner = unsafe { candle_core::safetensors::MmapedSafetensors::multi(files) }.map_err(|e| ModelError::file(&first, e))?;
     let stored = inner.tensors().into_iter().map(|(name, _)| name).collect();
     let read = Arc::new(Mutex::new(HashSet::new()));
@@ -165,13 +168,6 @@ pub fn mmap_tracked_var_builder(files: &[PathBuf], device: &Device) -> Result<(V
     Ok((vb, ReadTracker { stored, read }))
 }
 
-/// Memory-maps weight files into a `VarBuilder` (f32).
-pub fn mmap_var_builder(files: &[PathBuf], device: &Device) -> Result<VarBuilder<'static>, ModelError> {
-    // SAFETY: the files are mapped read-only; model directories are immutable
-    // once written (the trainer writes new ones atomically, never in place).
-    unsafe { VarBuilder::from_mmaped_safetensors(files, DType::F32, device) }
-        .map_err(|e| ModelError::file(files.first().cloned().unwrap_or_default(), e))
-}
 
 /// SHA-256 over a model directory: for every regular file (recursively, in
 /// byte order of the relative path, hidden temp files skipped) its relative
@@ -325,7 +321,7 @@ mod tests {
         let w = vb.pp("x").get_with_hints((2, 3), "w", candle_nn::Init::Randn { mean: 0.0, stdev: 1.0 }).unwrap();
         let path = dir.path().join(MODEL_WEIGHTS);
         save_varmaps(&path, &[&vm]).unwrap();
-        let loaded = mmap_var_builder(&weight_files(dir.path()).unwrap(), &Device::Cpu).unwrap();
+        let (loaded, _) = mmap_tracked_var_builder(&weight_files(dir.path()).unwrap(), &Device::Cpu).unwrap();
         let back = loaded.pp("x").get((2, 3), "w").unwrap();
         assert_eq!(w.to_vec2::<f32>().unwrap(), back.to_vec2::<f32>().unwrap());
         // A name in two maps is refused.

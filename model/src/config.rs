@@ -444,16 +444,6 @@ impl WorldFlyConfig {
                 format!("must be in 1..={}, got {}", crate::plan::MAX_DENOISING_STEPS, self.denoising_steps),
             ));
         }
-        // num_layers = 0 is num_layers' error, not coupling_every's (checked
-        // in full by the dual-branch validation below).
-        if self.variant == Variant::WorldFly && self.num_layers > 0 && !(1..=self.num_layers).contains(&self.coupling_every) {
-            // 0 or more than the layers would build no coupling block: the
-            // no-coupling ablation under the worldfly name.
-            return Err(ModelError::config(
-                "coupling_every",
-                format!("must be in 1..={} (num_layers) for the worldfly variant, got {}", self.num_layers, self.coupling_every),
-            ));
-        }
         self.text.validate().map_err(|e| ModelError::config("text", e))?;
         if !self.action_noise_scale.is_finite() || self.action_noise_scale < 0.0 {
             return Err(ModelError::config("action_noise_scale", "must be a finite number >= 0"));

@@ -182,7 +182,8 @@ impl WorldFly {
     /// `model.safetensors` (+ optional `vae.safetensors`), memory-mapped.
     /// Every stored tensor must be part of the model `config.json` describes
     /// (an imported LTX VAE's excepted): leftovers mean config and weights
-    /// belong to different models, an error naming the weights file.
+    /// belong to different models (a wrong variant, coupling_every or
+    /// num_layers that still builds), an error naming the weights file.
     pub fn load(dir: &Path, device: &Device) -> Result<Self, ModelError> {
         let cfg = WorldFlyConfig::from_file(&dir.join(CONFIG_FILE))?;
         let tok_path = dir.join(TOKENIZER_FILE);
@@ -193,18 +194,12 @@ impl WorldFly {
             ModelError::Candle(err) => ModelError::file(dir.join(checkpoint::MODEL_WEIGHTS), err),
             other => other,
         })?;
-        // Every stored tensor must have a place in the model the config
-        // describes: a tensor left over means config and weights disagree
-        // (a wrong variant, coupling_every or num_layers that still builds).
         // An imported diffusers LTX VAE is exempt: its file is a third
         // party's, and a checkpoint may carry tensors the single-frame port
         // has no use for.
-        let third_party = match &model.cfg.codec {
-            CodecConfig::LtxVideo(_) => Some(format!("{LTX_VAE_PREFIX}.")),
-            CodecConfig::ConvVae(_) => None,
-        };
-        let unread: Vec<String> =
-            tracker.unread().into_iter().filter(|n| third_party.as_ref().is_none_or(|p| !n.starts_with(p.as_str()))).collect();
+        let ltx = matches!(model.cfg.codec, CodecConfig::LtxVideo(_));
+        let ltx_prefix = format!("{LTX_VAE_PREFIX}.");
+        let unread: Vec<String> = tracker.unread().into_iter().filter(|n| !(ltx && n.starts_with(&ltx_prefix))).collect();
         if !unread.is_empty() {
             let shown: Vec<&str> = unread.iter().take(3).map(String::as_str).collect();
             return Err(ModelError::file(
@@ -462,8 +457,7 @@ impl WorldFly {
                         // The server checks the wire message; a library caller
                         // gets the same check: a NaN here would turn every
                         // velocity NaN and every action into an invalid Stop.
-                        worldfly_proto::Odometry::from_wire(&o.to_wire(), "odometry")
-                            .map_err(|e| ModelError::input("odometry", format!("{}: {}", e.field, e.problem)))?;
+                        o.validate("odometry").map_err(|e| ModelError::input("odometry", e.to_string()))?;
                     }
                 }
             }

@@ -96,8 +96,16 @@ impl Odometry {
     /// Reads a request's odometry; `field` is its path in the message
     /// (`odometry`), used in errors.
     pub fn from_wire(o: &v1::Odometry, field: &str) -> Result<Self, OdometryError> {
-        let leg = o.leg_distance_m.map(|v| ("leg_distance_m", v));
-        for (name, v) in [("distance_m", o.distance_m), ("turned_deg", o.turned_deg)].into_iter().chain(leg) {
+        let odometry = Self { distance_m: o.distance_m, turned_deg: o.turned_deg, leg_distance_m: o.leg_distance_m };
+        odometry.validate(field)?;
+        Ok(odometry)
+    }
+
+    /// Checks every value is a finite number in `[0, MAX_ODOMETRY_VALUE]` and
+    /// the leg no longer than the path; `field` prefixes the error's field.
+    pub fn validate(&self, field: &str) -> Result<(), OdometryError> {
+        let leg = self.leg_distance_m.map(|v| ("leg_distance_m", v));
+        for (name, v) in [("distance_m", self.distance_m), ("turned_deg", self.turned_deg)].into_iter().chain(leg) {
             if !v.is_finite() || !(0.0..=MAX_ODOMETRY_VALUE).contains(&v) {
                 return Err(OdometryError {
                     field: format!("{field}.{name}"),
@@ -105,16 +113,16 @@ impl Odometry {
                 });
             }
         }
-        if let Some(leg) = o.leg_distance_m {
+        if let Some(leg) = self.leg_distance_m {
             // A leg is part of the path; a small slack for float sums.
-            if leg > o.distance_m * 1.001 + 0.01 {
+            if leg > self.distance_m * 1.001 + 0.01 {
                 return Err(OdometryError {
                     field: format!("{field}.leg_distance_m"),
-                    problem: format!("{leg} is longer than the whole path, distance_m {}", o.distance_m),
+                    problem: format!("{leg} is longer than the whole path, distance_m {}", self.distance_m),
                 });
             }
         }
-        Ok(Self { distance_m: o.distance_m, turned_deg: o.turned_deg, leg_distance_m: o.leg_distance_m })
+        Ok(())
     }
 
     /// The wire message.

@@ -163,11 +163,19 @@ impl DualBranchConfig {
     /// Checks the shape constraints; names the offending field.
     pub fn validate(&self) -> Result<(), ModelError> {
         let bad = |field: &'static str, reason: String| Err(ModelError::Config { field, reason });
-        if self.history_length == 0 {
-            return bad("history_length", "must be at least 1".into());
-        }
-        if self.chunk_length == 0 {
-            return bad("chunk_length", "must be at least 1".into());
+        // Upper bounds far above any real model, so that a corrupt config
+        // is an error rather than an allocation that aborts the process.
+        for (field, value, cap) in [
+            ("history_length", self.history_length, 64),
+            ("chunk_length", self.chunk_length, 64),
+            ("num_layers", self.num_layers, 1024),
+        ] {
+            if value == 0 {
+                return bad(field, "must be at least 1".into());
+            }
+            if value > cap {
+                return bad(field, format!("{value} is above the limit of {cap}"));
+            }
         }
         if self.patch_size == 0 || self.latent_height % self.patch_size != 0 || self.latent_width % self.patch_size != 0 {
             return bad(
@@ -178,19 +186,13 @@ impl DualBranchConfig {
         if self.latent_channels == 0 {
             return bad("latent_channels", "must be at least 1".into());
         }
-        // Upper bounds far above any real model, so that a corrupt config
-        // is an error rather than an allocation that aborts the process.
-        for (field, value, cap) in [
-            ("num_layers", self.num_layers, 1024),
-            ("history_length", self.history_length, 64),
-            ("chunk_length", self.chunk_length, 64),
-        ] {
-            if value > cap {
-                return bad(field, format!("{value} is above the limit of {cap}"));
-            }
-        }
-        if self.num_layers == 0 {
-            return bad("num_layers", "must be at least 1".into());
+        if self.variant == Variant::WorldFly && !(1..=self.num_layers).contains(&self.coupling_every) {
+            // 0 or more than the layers would build no coupling block: the
+            // no-coupling ablation under the worldfly name.
+            return bad(
+                "coupling_every",
+                format!("must be in 1..={} (num_layers) for the worldfly variant, got {}", self.num_layers, self.coupling_every),
+            );
         }
         if self.variant.has_world_branch() && (self.world_heads == 0 || self.d_world % self.world_heads != 0) {
             return bad("world_heads", format!("{} must divide d_world {}", self.world_heads, self.d_world));
