@@ -316,10 +316,7 @@ pub fn run_split<'w>(
     };
     let (mut file, mut records) = match run.out_dir {
         Some(dir) => {
-            let (f, r) = RecordFile::open(dir, run.resume, |path, records| {
-                check_resumable(dir, records.len(), &info)?;
-                check_resumable_records(path, records, episodes, run.split)
-            })?;
+            let (f, r) = RecordFile::open(dir, run.resume, &info, episodes)?;
             (Some(f), r)
         }
         None => (None, Vec::new()),
@@ -358,7 +355,7 @@ pub fn run_split<'w>(
 /// mix two runs. With `records` episodes recorded, a missing or unreadable
 /// summary is refused too, since nothing then says how they were made;
 /// only a folder with neither is a fresh start.
-pub fn check_resumable(dir: &Path, records: usize, info: &RunInfo<'_>) -> Result<(), EvalError> {
+fn check_resumable(dir: &Path, records: usize, info: &RunInfo<'_>) -> Result<(), EvalError> {
     let path = dir.join("summary.json");
     let unverifiable = |problem: String| EvalError::Unverifiable { path: path.clone(), records, problem };
     let text = match std::fs::read_to_string(&path) {
@@ -380,7 +377,7 @@ pub fn check_resumable(dir: &Path, records: usize, info: &RunInfo<'_>) -> Result
 /// same ids for other routes) or none of them (another split, or more
 /// `--episodes`): the summary covers every record of the file, so either
 /// would be mixed in unnoticed.
-pub fn check_resumable_records(path: &Path, records: &[EpisodeRecord], episodes: &[Episode], split: &str) -> Result<(), EvalError> {
+fn check_resumable_records(path: &Path, records: &[EpisodeRecord], episodes: &[Episode], split: &str) -> Result<(), EvalError> {
     let by_id: HashMap<&str, &Episode> = episodes.iter().map(|e| (e.id.as_str(), e)).collect();
     for r in records {
         let Some(e) = by_id.get(r.id.as_str()) else {
@@ -501,14 +498,16 @@ pub struct RecordFile {
 
 impl RecordFile {
     /// Create and lock `dir` and open its `episodes.jsonl`. With `resume` the
-    /// records already there are passed to `check` (which may refuse them
-    /// before anything is written), then kept and returned, and a torn last
-    /// line is dropped. Without it, a file that holds anything is refused
-    /// (it would be lost); the run starts empty.
+    /// records already there are checked against the run `info` describes
+    /// over `episodes` (`check_resumable`, `check_resumable_records`:
+    /// refused before anything is written), then kept and returned, and a
+    /// torn last line is dropped. Without it, a file that holds anything is
+    /// refused (it would be lost); the run starts empty.
     pub fn open(
         dir: &Path,
         resume: bool,
-        check: impl FnOnce(&Path, &[EpisodeRecord]) -> Result<(), EvalError>,
+        info: &RunInfo<'_>,
+        episodes: &[Episode],
     ) -> Result<(RecordFile, Vec<EpisodeRecord>), EvalError> {
         std::fs::create_dir_all(dir).map_err(io(dir))?;
         let lock = RunLock::acquire(dir)?;
@@ -518,7 +517,8 @@ impl RecordFile {
             let (kept, clean) = read_record_lines(&path)?;
             let lines: Vec<String>;
             (lines, records) = kept.into_iter().unzip();
-            check(&path, &records)?;
+            check_resumable(dir, records.len(), info)?;
+            check_resumable_records(&path, &records, episodes, info.split)?;
             if !clean {
                 // Without the torn tail, so appends start on a clean line;
                 // through a temporary file, so a kill now loses nothing; the
@@ -766,15 +766,8 @@ mod tests {
     #[test]
     fn files_are_written_and_resume_skips_recorded_episodes() {
         let dir = tempfile::tempdir().unwrap();
-        let world = Boxes(vec![]);
-        let kin = Kinematics::new(&world, 1.0);
-        let mut eps = Vec::new();
-        for k in 0..4 {
-            let mut e = episode(vec![Primitive::Forward9m, Primitive::Forward9m, Primitive::Stop], [18.0, 0.0, 10.0]);
-            e.id = format!("easy-{k:04}");
-            eps.push(e);
-        }
-        let lookup = |_: &Episode| Some((kin, None));
+        let eps = four_episodes();
+        let lookup = open_sky;
         let run = easy_run(dir.path(), false);
         let full = run_split(&run, &mut ExpertPolicy::default(), &eps, &lookup).unwrap();
         assert_eq!(full.episodes, 4);
@@ -827,12 +820,10 @@ mod tests {
             }
         }
         let dir = tempfile::tempdir().unwrap();
-        let world = Boxes(vec![]);
-        let kin = Kinematics::new(&world, 1.0);
         let eps: Vec<Episode> = (0..4)
             .map(|k| Episode { id: format!("easy-{k:04}"), ..episode(vec![Primitive::Forward9m, Primitive::Stop], [18.0, 0.0, 10.0]) })
             .collect();
-        let lookup = |_: &Episode| Some((kin, None));
+        let lookup = open_sky;
         let run = easy_run(dir.path(), false);
         let mut policy = Peeking(dir.path(), ExpertPolicy::default(), Vec::new());
         let last = run_split(&run, &mut policy, &eps, &lookup).unwrap();
@@ -850,6 +841,14 @@ mod tests {
         assert!(on_disk.intervals.is_some());
         assert_eq!(on_disk, Summary { settings, ..Summary::from_records("easy", "expert", run.config.success_radius, &records) });
         assert_eq!(on_disk, last);
+    }
+
+    /// No buildings: every episode of these tests flies in open sky.
+    static OPEN_SKY: Boxes = Boxes(Vec::new());
+
+    /// The world lookup of the open-sky tests (no camera).
+    fn open_sky(_: &Episode) -> Option<(Kinematics<'static>, Option<&'static dyn Camera>)> {
+        Some((Kinematics::new(&OPEN_SKY, 1.0), None))
     }
 
     /// A TEST-EASY run (seed 0, default settings, no progress) writing to `out`.
@@ -874,11 +873,9 @@ mod tests {
     #[test]
     fn a_local_resume_refuses_other_settings_and_episodes_outside_the_split() {
         let dir = tempfile::tempdir().unwrap();
-        let world = Boxes(vec![]);
-        let kin = Kinematics::new(&world, 1.0);
-        let lookup = |_: &Episode| Some((kin, None));
+        let lookup = open_sky;
         let eps = four_episodes();
-        let run = EvalRun { split: "easy", episode_seed: 0, policy_seed: Some(0), config: EvalConfig::default(), out_dir: Some(dir.path()), resume: false, progress: None };
+        let run = EvalRun { policy_seed: Some(0), ..easy_run(dir.path(), false) };
         run_split(&run, &mut RandomPolicy::new(0), &eps[..2], &lookup).unwrap();
         let path = dir.path().join("episodes.jsonl");
         let before = std::fs::read_to_string(&path).unwrap();
@@ -917,9 +914,7 @@ mod tests {
     #[test]
     fn a_resume_without_a_readable_summary_is_refused_when_episodes_are_recorded() {
         let dir = tempfile::tempdir().unwrap();
-        let world = Boxes(vec![]);
-        let kin = Kinematics::new(&world, 1.0);
-        let lookup = |_: &Episode| Some((kin, None));
+        let lookup = open_sky;
         let eps = four_episodes();
         let out = dir.path().join("run");
         let run = easy_run(&out, true);
@@ -939,9 +934,7 @@ mod tests {
     #[test]
     fn a_fresh_run_refuses_a_folder_that_holds_episodes() {
         let dir = tempfile::tempdir().unwrap();
-        let world = Boxes(vec![]);
-        let kin = Kinematics::new(&world, 1.0);
-        let lookup = |_: &Episode| Some((kin, None));
+        let lookup = open_sky;
         let eps = four_episodes();
         let run = easy_run(dir.path(), false);
         // An empty file (a run killed before its first episode) is no loss.
@@ -975,9 +968,7 @@ mod tests {
     #[test]
     fn a_resume_keeps_the_recorded_lines_verbatim() {
         let dir = tempfile::tempdir().unwrap();
-        let world = Boxes(vec![]);
-        let kin = Kinematics::new(&world, 1.0);
-        let lookup = |_: &Episode| Some((kin, None));
+        let lookup = open_sky;
         let eps = four_episodes();
         let run = easy_run(dir.path(), false);
         run_split(&run, &mut ExpertPolicy::default(), &eps[..2], &lookup).unwrap();
@@ -1006,9 +997,7 @@ mod tests {
         let held = RunLock::acquire(dir.path()).unwrap();
         let lock_path = dir.path().join(LOCK_FILE);
         assert_eq!(std::fs::read_to_string(&lock_path).unwrap().trim(), std::process::id().to_string());
-        let world = Boxes(vec![]);
-        let kin = Kinematics::new(&world, 1.0);
-        let lookup = |_: &Episode| Some((kin, None));
+        let lookup = open_sky;
         let run = easy_run(dir.path(), true);
         let err = run_split(&run, &mut ExpertPolicy::default(), &four_episodes(), &lookup).unwrap_err();
         assert!(matches!(err, EvalError::Locked { .. }), "{err}");

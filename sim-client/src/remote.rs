@@ -346,8 +346,7 @@ pub fn check_same_model(infos: &[(String, InfoResponse)]) -> Result<(), RemoteEr
                 ),
             });
         }
-        // Older servers leave the noise scale out: they sampled at 1.
-        let noise = |i: &InfoResponse| i.action_noise_scale.unwrap_or(1.0).to_string();
+        let noise = |i: &InfoResponse| action_noise_scale(i).to_string();
         let fields: [(&str, String, String); 10] = [
             ("variant", info.variant.clone(), first.variant.clone()),
             ("preset", info.preset.clone(), first.preset.clone()),
@@ -372,6 +371,12 @@ pub fn check_same_model(infos: &[(String, InfoResponse)]) -> Result<(), RemoteEr
         }
     }
     Ok(())
+}
+
+/// The action noise scale `info`'s server samples at: servers older than
+/// the field leave it out, and they sampled at 1.
+pub fn action_noise_scale(info: &InfoResponse) -> f64 {
+    info.action_noise_scale.unwrap_or(1.0)
 }
 
 #[cfg(test)]

@@ -34,7 +34,7 @@ use worldfly_proto::v1::{InfoResponse, PlanOptions, PlanRequest, PlanResponse};
 use crate::consensus;
 use crate::episodes::{stream_seed, Episode};
 use crate::eval::{
-    check_resumable, check_resumable_records, store_summary, write_summary, Camera, EpisodeRunner, EvalConfig, EvalError, ProgressFn, RecordFile,
+    store_summary, write_summary, Camera, EpisodeRunner, EvalConfig, EvalError, ProgressFn, RecordFile,
     RunInfo,
 };
 use crate::frames_out::EpisodeFrames;
@@ -123,8 +123,7 @@ pub async fn check_servers(pool: &ServerPool, settings: &WireSettings) -> Result
         device: info.device.clone(),
         server_version: info.server_version.clone(),
         denoising_steps: settings.denoising_steps.unwrap_or(info.default_denoising_steps),
-        // Servers older than the field do not send it: they sampled at 1.
-        action_noise_scale: info.action_noise_scale.unwrap_or(1.0),
+        action_noise_scale: crate::remote::action_noise_scale(&info),
         action_voting: settings.voting,
         consensus: (settings.consensus > 1).then_some(settings.consensus),
     };
@@ -179,10 +178,7 @@ pub fn run_split_remote(
     };
     let (mut file, mut records) = match run.out_dir {
         Some(dir) => {
-            let (f, r) = RecordFile::open(dir, run.resume, |path, records| {
-                check_resumable(dir, records.len(), &info)?;
-                check_resumable_records(path, records, episodes, run.split)
-            })?;
+            let (f, r) = RecordFile::open(dir, run.resume, &info, episodes)?;
             (Some(f), r)
         }
         None => (None, Vec::new()),
