@@ -21,10 +21,15 @@ MODEL="${MODEL:-models/worldfly-small}"
 
 cargo build --release --locked -p worldfly-server -p worldfly-sim-client
 
+# Whether a Planner on $PORT says SERVING now.
+healthy() {
+    target/release/worldfly-health --server "http://127.0.0.1:$PORT" --wait 0 >/dev/null 2>&1
+}
+
 mkdir -p "$OUT"
 # Another Planner already on the port would answer the health check below and
 # be evaluated in place of this model (ours would fail to bind and exit).
-if target/release/worldfly-health --server "http://127.0.0.1:$PORT" --wait 0 >/dev/null 2>&1; then
+if healthy; then
     echo "main-job: a Planner server already answers on port $PORT; stop it or set PORT=" >&2
     exit 1
 fi
@@ -53,7 +58,7 @@ for _ in $(seq 300); do
     if ! kill -0 "$SERVER_PID" 2>/dev/null; then
         break
     fi
-    if target/release/worldfly-health --server "http://127.0.0.1:$PORT" --wait 0 >/dev/null 2>&1; then
+    if healthy; then
         kill -0 "$SERVER_PID" 2>/dev/null && ready=1
         break
     fi
