@@ -154,9 +154,32 @@ impl SimpleBackend for TrackedSafetensors {
     }
 }
 
+/// Refuses a tensor name stored in two of the files: candle's multi-file
+/// loader would keep one of the two silently, so which weights a model ran
+/// with would depend on the loader, not on the directory.
+fn refuse_tensors_stored_twice(files: &[PathBuf]) -> Result<(), ModelError> {
+    let mut seen: HashMap<String, &PathBuf> = HashMap::new();
+    for file in files {
+        // SAFETY: as in mmap_tracked_var_builder; only the header is read here.
+        let one = unsafe { candle_core::safetensors::MmapedSafetensors::new(file) }.map_err(|e| ModelError::file(file, e))?;
+        let mut names: Vec<String> = one.tensors().into_iter().map(|(name, _)| name).collect();
+        names.sort();
+        for name in names {
+            if let Some(earlier) = seen.insert(name.clone(), file) {
+                return Err(ModelError::file(
+                    file,
+                    format!("tensor `{name}` is also stored in {} (a model directory stores each tensor once)", earlier.display()),
+                ));
+            }
+        }
+    }
+    Ok(())
+}
+
 /// Memory-maps weight files into a `VarBuilder` (f32) that reports which
 /// stored tensors were read (see [`ReadTracker::unread`]).
 pub fn mmap_tracked_var_builder(files: &[PathBuf], device: &Device) -> Result<(VarBuilder<'static>, ReadTracker), ModelError> {
+    refuse_tensors_stored_twice(files)?;
     let first = files.first().cloned().unwrap_or_default();
     // SAFETY: the files are mapped read-only; model directories are immutable
     // once written (the trainer writes new ones atomically, never in place).

@@ -183,6 +183,24 @@ fn weights_the_config_does_not_use_are_refused() {
     WorldFly::load(dir.path(), &Device::Cpu).unwrap();
 }
 
+/// A tensor stored in both weight files is refused, naming both: candle's
+/// multi-file loader would keep either copy silently.
+#[test]
+fn a_tensor_stored_in_both_weight_files_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    WorldFly::random_init(WorldFlyConfig::tiny(), tokenizer(), &Device::Cpu, 3).unwrap().save(dir.path()).unwrap();
+    let (model_file, vae_file) = (dir.path().join("model.safetensors"), dir.path().join("vae.safetensors"));
+    let model_tensors = candle_core::safetensors::load(&model_file, &Device::Cpu).unwrap();
+    let mut vae_tensors =
+        if vae_file.is_file() { candle_core::safetensors::load(&vae_file, &Device::Cpu).unwrap() } else { Default::default() };
+    let (name, tensor) = model_tensors.iter().min_by_key(|(n, _)| n.as_str()).map(|(n, t)| (n.clone(), t.clone())).unwrap();
+    vae_tensors.insert(name.clone(), tensor);
+    candle_core::safetensors::save(&vae_tensors, &vae_file).unwrap();
+    let err = WorldFly::load(dir.path(), &Device::Cpu).err().expect("a tensor stored twice must not load").to_string();
+    assert!(err.contains(&name) && err.contains("vae.safetensors") && err.contains("model.safetensors"), "{err}");
+    assert!(err.contains("also stored"), "{err}");
+}
+
 #[test]
 fn save_then_load_gives_identical_plans_for_every_variant() {
     for variant in [Variant::WorldFly, Variant::NoCoupling, Variant::ActionOnly] {

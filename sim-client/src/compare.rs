@@ -35,8 +35,6 @@ pub enum CompareError {
     Records(#[from] EvalError),
     #[error("{path}: no episodes recorded (is it a finished run's --out folder?)")]
     Empty { path: PathBuf },
-    #[error("{path}: episode {id} is recorded {count} times")]
-    Duplicate { path: PathBuf, id: String, count: usize },
     #[error("no run folder given")]
     NoRun,
     #[error("the runs differ in {field}: {detail}")]
@@ -72,13 +70,15 @@ impl Run {
                 r.id = format!("{}@seed{}", r.id, summary.episode_seed);
             }
         }
-        Self::from_parts(vec![(dir.to_path_buf(), summary)], records, &path)
+        Ok(Self::from_parts(vec![(dir.to_path_buf(), summary)], records))
     }
 
     /// Pool run folders of one policy on different splits, or on other
     /// episode sets of a split (`--seed`), into one side.
     pub fn load_all(dirs: &[PathBuf]) -> Result<Self, CompareError> {
-        let Some(first) = dirs.first() else { return Err(CompareError::NoRun) };
+        if dirs.is_empty() {
+            return Err(CompareError::NoRun);
+        }
         let mut parts = Vec::new();
         let mut records = Vec::new();
         for dir in dirs {
@@ -104,17 +104,15 @@ impl Run {
                 return Err(CompareError::Mismatch { field: d.flag, detail: detail(&format!("were run with {} and {}", d.recorded, d.other)) });
             }
         }
-        Self::from_parts(parts, records, first)
+        Ok(Self::from_parts(parts, records))
     }
 
-    fn from_parts(parts: Vec<(PathBuf, Summary)>, mut records: Vec<EpisodeRecord>, path: &Path) -> Result<Self, CompareError> {
+    /// Each id is there once: `read_records` refuses a file that repeats
+    /// one, pooled parts are of different splits or episode sets (checked
+    /// above), and ids carry both (`easy-0003`, `easy-0003@seed1`).
+    fn from_parts(parts: Vec<(PathBuf, Summary)>, mut records: Vec<EpisodeRecord>) -> Self {
         records.sort_by(|a, b| a.id.cmp(&b.id));
-        if let Some(w) = records.windows(2).find(|w| w[0].id == w[1].id) {
-            let id = w[0].id.clone();
-            let count = records.iter().filter(|r| r.id == id).count();
-            return Err(CompareError::Duplicate { path: path.to_path_buf(), id, count });
-        }
-        Ok(Run { parts, records })
+        Run { parts, records }
     }
 
     /// The split, or the pooled splits joined by `+`; an episode set
@@ -231,7 +229,9 @@ fn setting_differences(a: &Run, b: &Run) -> Vec<SettingDifference> {
 /// instructions flew other tasks, like one with another success radius.
 const PROTOCOL_FLAGS: [&str; 2] = ["--max-steps", "--llm-endpoint / --llm-model"];
 
-fn check_comparable(a: &Run, b: &Run) -> Result<(), CompareError> {
+/// Refuses runs that flew other tasks or other episodes; returns the
+/// settings they differ in otherwise (noted under the table).
+fn check_comparable(a: &Run, b: &Run) -> Result<Vec<SettingDifference>, CompareError> {
     if a.split() != b.split() {
         return Err(CompareError::Mismatch { field: "split", detail: format!("A is {}, B is {}", a.split(), b.split()) });
     }
@@ -241,7 +241,8 @@ fn check_comparable(a: &Run, b: &Run) -> Result<(), CompareError> {
             detail: format!("A used {} m, B {} m", a.success_radius(), b.success_radius()),
         });
     }
-    if let Some(d) = setting_differences(a, b).into_iter().find(|d| PROTOCOL_FLAGS.contains(&d.flag)) {
+    let differences = setting_differences(a, b);
+    if let Some(d) = differences.iter().find(|d| PROTOCOL_FLAGS.contains(&d.flag)) {
         return Err(CompareError::Mismatch { field: d.flag, detail: format!("A used {}, B {}", d.recorded, d.other) });
     }
     let (ia, ib) = (ids(a), ids(b));
@@ -273,13 +274,13 @@ fn check_comparable(a: &Run, b: &Run) -> Result<(), CompareError> {
             });
         }
     }
-    Ok(())
+    Ok(differences)
 }
 
 impl Comparison {
     /// Compare `a` with `b`, resampling `resamples` times from `seed`.
     pub fn of(a: &Run, b: &Run, resamples: usize, seed: u64) -> Result<Self, CompareError> {
-        check_comparable(a, b)?;
+        let differences = check_comparable(a, b)?;
         let n = a.records.len();
         let pairs: Vec<(&EpisodeRecord, &EpisodeRecord)> = a.records.iter().zip(&b.records).collect();
         let column = |f: &dyn Fn(&EpisodeRecord) -> f64| -> (Vec<f64>, Vec<f64>) { pairs.iter().map(|(x, y)| (f(x), f(y))).unzip() };
@@ -331,7 +332,7 @@ impl Comparison {
             ],
             resamples,
             seed,
-            notes: setting_differences(a, b).iter().map(|d| format!("{} {} in A, {} in B", d.flag, d.recorded, d.other)).collect(),
+            notes: differences.iter().map(|d| format!("{} {} in A, {} in B", d.flag, d.recorded, d.other)).collect(),
         })
     }
 

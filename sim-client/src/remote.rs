@@ -11,12 +11,23 @@
 //! flight (ties: the first listed), so several servers split a run evenly and
 //! one episode stays on one server (its frame and instruction caches stay
 //! warm). On a transient error the next attempt moves to the next server.
+//!
+//! Admission: a server refuses a Plan with RESOURCE_EXHAUSTED once
+//! `max_queue` requests wait for its model, so this client keeps at most
+//! `max_queue + max_batch_size` (both from the server's Info) of its own
+//! Plans in flight to each server and queues the rest itself. Without the
+//! bound, `--concurrency 8 --consensus 16` sent 128 Plans at once to a server
+//! that admits 64 + 8 and turned most of them into retries that could run
+//! out. A server shared with other clients can still be full: that stays a
+//! retry.
 
 use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
 use tonic::metadata::{Ascii, MetadataValue};
 use tonic::transport::{Channel, Endpoint};
+use tokio::sync::Semaphore;
 use tonic::{Code, Request, Status};
 use worldfly_proto::v1::planner_client::PlannerClient;
 use worldfly_proto::v1::{InfoRequest, InfoResponse, PlanRequest, PlanResponse};
@@ -107,6 +118,17 @@ struct Server {
     client: PlannerClient<Channel>,
     /// Episodes currently leased to this server.
     active: AtomicUsize,
+    /// This client's Plans in flight to the server, bounded by what it admits
+    /// (set from its Info by [`ServerPool::info_all`]; unbounded before).
+    in_flight: OnceLock<Semaphore>,
+}
+
+/// How many Plans a server admits at once without refusing any: `max_queue`
+/// waiting plus at least one batch being computed (a server runs one or more
+/// model workers of `max_batch_size` each; one is the safe assumption).
+/// `None` when the Info does not say (a server older than the fields).
+pub fn admitted_plans(info: &InfoResponse) -> Option<usize> {
+    (info.max_queue > 0).then(|| info.max_queue as usize + info.max_batch_size.max(1) as usize)
 }
 
 /// The servers of one run. Cheap to share by reference between worker threads.
@@ -157,7 +179,7 @@ impl ServerPool {
             let client = PlannerClient::new(endpoint.connect_lazy())
                 .max_decoding_message_size(MAX_MESSAGE_BYTES)
                 .max_encoding_message_size(MAX_MESSAGE_BYTES);
-            servers.push(Server { url, client, active: AtomicUsize::new(0) });
+            servers.push(Server { url, client, active: AtomicUsize::new(0), in_flight: OnceLock::new() });
         }
         let authorization = match api_key.filter(|k| !k.is_empty()) {
             None => None,
@@ -190,7 +212,9 @@ impl ServerPool {
         r
     }
 
-    /// Info of every server (retried like Plan: a server may still be loading).
+    /// Info of every server (retried like Plan: a server may still be
+    /// loading). Also bounds this client's Plans in flight to each server by
+    /// what its Info says it admits ([`admitted_plans`]).
     pub async fn info_all(&self) -> Result<Vec<(String, InfoResponse)>, RemoteError> {
         let mut out = Vec::with_capacity(self.servers.len());
         for first in 0..self.servers.len() {
@@ -202,6 +226,10 @@ impl ServerPool {
                     async move { c.info(r).await }
                 })
                 .await?;
+            if let Some(n) = admitted_plans(&info) {
+                // A second info_all keeps the first bound: a server's limits are flags, fixed while it runs.
+                let _ = self.servers[first].in_flight.set(Semaphore::new(n));
+            }
             out.push((self.servers[first].url.clone(), info));
         }
         Ok(out)
@@ -219,9 +247,19 @@ impl ServerPool {
             let mut index = leased;
             let response = self
                 .with_retries("Plan", &mut index, true, |i| {
-                    let mut c = self.servers[i].client.clone();
+                    let server = &self.servers[i];
+                    let mut c = server.client.clone();
                     let r = self.request(request.clone());
-                    async move { c.plan(r).await }
+                    async move {
+                        // The permit is held for the call only (never across
+                        // calls), so waiting for one cannot deadlock. The
+                        // semaphore is never closed (acquire cannot fail).
+                        let _permit = match server.in_flight.get() {
+                            Some(s) => s.acquire().await.ok(),
+                            None => None,
+                        };
+                        c.plan(r).await
+                    }
                 })
                 .await?;
             Ok::<_, RemoteError>((response, index))
@@ -392,6 +430,16 @@ mod tests {
         // Huge retry numbers stay at the cap (no overflow).
         assert_eq!(p.delay(u32::MAX), Duration::from_millis(1000));
         assert_eq!(RetryPolicy { limit: 0, ..p }.total_wait(), Duration::ZERO);
+    }
+
+    #[test]
+    fn a_server_admits_its_queue_and_one_batch() {
+        let mut i = InfoResponse { max_queue: 64, max_batch_size: 8, ..Default::default() };
+        assert_eq!(admitted_plans(&i), Some(72));
+        i.max_batch_size = 0;
+        assert_eq!(admitted_plans(&i), Some(65));
+        i.max_queue = 0;
+        assert_eq!(admitted_plans(&i), None, "an Info without the field sets no bound");
     }
 
     #[test]

@@ -8,7 +8,9 @@
 //! 2. a client killed midway and resumed writes the same `summary.json` as an
 //!    uninterrupted run;
 //! 3. a server shut down midway and restarted on the same port: the client
-//!    retries and finishes without losing or duplicating an episode.
+//!    retries and finishes without losing or duplicating an episode;
+//! 4. `--consensus` beyond the server's queue waits for room instead of
+//!    being refused.
 //!
 //! The random model's action vectors match no row of the action table, so its
 //! episodes end as `invalid_action` after one Plan; that is fine for these
@@ -186,6 +188,29 @@ async fn the_summary_is_the_aggregate_of_the_episode_file() {
     assert!(stderr(&other).contains("--resume") && stderr(&other).contains("--denoising-steps 8 (this run: 3)"), "{}", stderr(&other));
     assert!(stderr(&other).contains("--imagination-metrics true (this run: false)"), "{}", stderr(&other));
     assert_eq!(summary(&out).0, before);
+    server.shutdown();
+    server.wait().await.unwrap();
+}
+
+/// `--consensus 8` on 2 episodes sends 16 Plans at once; a server with a
+/// queue of 1 and batches of 1 admits 2 or 3 of them. The client bounds its
+/// own Plans in flight by the server's Info, so the run finishes without a
+/// single RESOURCE_EXHAUSTED, even with retries off.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn consensus_beyond_the_servers_queue_waits_instead_of_being_refused() {
+    let model = tiny_model_dir();
+    let server = start_server(model.path(), |a| {
+        a.max_queue = 1;
+        a.max_batch_size = 1;
+    })
+    .await;
+    let url = format!("http://{}", server.grpc_addr);
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    let finished = run(eval_args(&url, &out, &["--consensus", "8", "--retry-limit", "0"]), &[]).await;
+    assert!(finished.status.success(), "{}", stderr(&finished));
+    assert!(!stderr(&finished).contains("ResourceExhausted"), "{}", stderr(&finished));
+    check_consistent(&out);
     server.shutdown();
     server.wait().await.unwrap();
 }
