@@ -14,12 +14,14 @@
 //!
 //! Admission: a server refuses a Plan with RESOURCE_EXHAUSTED once
 //! `max_queue` requests wait for its model, so this client keeps at most
-//! `max_queue + max_batch_size` (both from the server's Info) of its own
-//! Plans in flight to each server and queues the rest itself. Without the
-//! bound, `--concurrency 8 --consensus 16` sent 128 Plans at once to a server
-//! that admits 64 + 8 and turned most of them into retries that could run
-//! out. A server shared with other clients can still be full: that stays a
-//! retry.
+//! `max_queue` (from the server's Info) of its own Plans in flight to each
+//! server and queues the rest itself. Without the bound, `--concurrency 8
+//! --consensus 16` sent 128 Plans at once to a server with a queue of 64
+//! and turned most of them into retries that could run out. The bound does
+//! not count the batches being computed: between two batches every Plan in
+//! flight may be waiting (a bound of `max_queue + max_batch_size` still
+//! drew refusals). A server shared with other clients can still be full:
+//! that stays a retry.
 
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::OnceLock;
@@ -108,6 +110,7 @@ fn hint(code: Code) -> &'static str {
     match code {
         Code::InvalidArgument => " (not retried: the request is wrong; please report this as a bug)",
         Code::Unauthenticated => " (check --api-key / WORLDFLY_API_KEY)",
+        Code::OutOfRange => " (not retried: a message over a size limit, the server's --max-message-mib (its Info's max_message_bytes) or this client's 64 MiB)",
         Code::DeadlineExceeded => " (the server was too slow for --plan-timeout; raise it or lower --concurrency)",
         _ => " (not retried: only UNAVAILABLE, RESOURCE_EXHAUSTED and connection errors are)",
     }
@@ -123,12 +126,12 @@ struct Server {
     in_flight: OnceLock<Semaphore>,
 }
 
-/// How many Plans a server admits at once without refusing any: `max_queue`
-/// waiting plus at least one batch being computed (a server runs one or more
-/// model workers of `max_batch_size` each; one is the safe assumption).
-/// `None` when the Info does not say (a server older than the fields).
+/// How many Plans a server admits at once without refusing any, whatever
+/// its workers are doing: its `max_queue` (all of them may be waiting between
+/// two batches). `None` when the Info does not say (a server older than the
+/// field).
 pub fn admitted_plans(info: &InfoResponse) -> Option<usize> {
-    (info.max_queue > 0).then(|| info.max_queue as usize + info.max_batch_size.max(1) as usize)
+    (info.max_queue > 0).then_some(info.max_queue as usize)
 }
 
 /// The servers of one run. Cheap to share by reference between worker threads.
@@ -433,11 +436,9 @@ mod tests {
     }
 
     #[test]
-    fn a_server_admits_its_queue_and_one_batch() {
+    fn a_server_admits_its_queue() {
         let mut i = InfoResponse { max_queue: 64, max_batch_size: 8, ..Default::default() };
-        assert_eq!(admitted_plans(&i), Some(72));
-        i.max_batch_size = 0;
-        assert_eq!(admitted_plans(&i), Some(65));
+        assert_eq!(admitted_plans(&i), Some(64));
         i.max_queue = 0;
         assert_eq!(admitted_plans(&i), None, "an Info without the field sets no bound");
     }
