@@ -81,8 +81,11 @@ pub struct ServerArgs {
     /// Frame-latent cache entries.
     #[arg(long, env = "WORLDFLY_FRAME_CACHE", default_value_t = 2048)]
     pub frame_cache_size: usize,
-    /// Largest accepted / sent gRPC message, MiB.
-    #[arg(long, env = "WORLDFLY_MAX_MESSAGE_MIB", default_value_t = 16)]
+    /// Largest accepted / sent gRPC message, MiB. The default admits a Plan
+    /// of 3 raw RGB8 frames at --max-frame-side (3 x 2048 x 2048 x 3 bytes =
+    /// 36 MiB) with the longest instruction; a larger message fails with
+    /// OUT_OF_RANGE before validation.
+    #[arg(long, env = "WORLDFLY_MAX_MESSAGE_MIB", default_value_t = 40)]
     pub max_message_mib: usize,
     /// Largest accepted frame width or height, pixels.
     #[arg(long, env = "WORLDFLY_MAX_FRAME_SIDE", default_value_t = 2048)]
@@ -111,7 +114,24 @@ pub struct ServerArgs {
 /// the value a valid `Duration` (`inf` would panic converting).
 pub const MAX_SHUTDOWN_SECONDS: f64 = 3600.0;
 
+/// Largest accepted `--max-message-mib` (4 GiB - 1 MiB: Info's
+/// `max_message_bytes` is a uint32).
+pub const MAX_MESSAGE_MIB: usize = 4095;
+
 impl ServerArgs {
+    /// `--max-message-mib` in bytes.
+    pub fn max_message_bytes(&self) -> usize {
+        self.max_message_mib.saturating_mul(1 << 20)
+    }
+
+    /// The largest Plan the other limits admit: `history_length` raw RGB8
+    /// frames at `--max-frame-side` square and the longest instruction,
+    /// plus 64 KiB for the other fields and the protobuf framing.
+    pub fn largest_admitted_plan_bytes(&self, history_length: usize) -> usize {
+        let side = self.max_frame_side as usize;
+        history_length.saturating_mul(side).saturating_mul(side).saturating_mul(3) + self.max_instruction_bytes + (64 << 10)
+    }
+
     /// Refuse flag values the server cannot run with, naming the flag, before
     /// anything is bound or loaded: a value found wrong only by the model
     /// loader would surface after `listening on ...` was printed, so a
@@ -134,6 +154,9 @@ impl ServerArgs {
             if value == 0 {
                 bail!("{flag} 0: must be at least 1");
             }
+        }
+        if self.max_message_mib > MAX_MESSAGE_MIB {
+            bail!("--max-message-mib {}: must be at most {MAX_MESSAGE_MIB} (Info reports the size in a 32-bit field)", self.max_message_mib);
         }
         let cap = worldfly_model::plan::MAX_DENOISING_STEPS as u32;
         if self.max_denoising_steps == 0 || self.max_denoising_steps > cap {
@@ -184,6 +207,7 @@ mod tests {
             ("--drain-timeout inf", Box::new(|a| a.drain_timeout = f64::INFINITY)),
             ("--drain-timeout NaN", Box::new(|a| a.drain_timeout = f64::NAN)),
             ("--shutdown-grace -1", Box::new(|a| a.shutdown_grace = -1.0)),
+            ("--max-message-mib 4096", Box::new(|a| a.max_message_mib = 4096)),
         ];
         for (flag, set) in cases {
             let mut args = ServerArgs::for_model("m");
@@ -194,6 +218,20 @@ mod tests {
         let mut args = ServerArgs::for_model("m");
         args.denoising_steps = Some(200);
         args.drain_timeout = MAX_SHUTDOWN_SECONDS;
+        args.max_message_mib = MAX_MESSAGE_MIB;
         assert!(args.check().is_ok(), "the limits themselves are accepted");
+    }
+
+    /// The default message cap admits what the default frame and instruction
+    /// limits admit (3 raw RGB8 frames at --max-frame-side): otherwise a
+    /// request inside every documented limit fails in the transport with
+    /// OUT_OF_RANGE.
+    #[test]
+    fn the_default_message_cap_admits_the_largest_admitted_plan() {
+        let args = ServerArgs::for_model("m");
+        assert!(args.largest_admitted_plan_bytes(3) <= args.max_message_bytes(), "{} > {}", args.largest_admitted_plan_bytes(3), args.max_message_bytes());
+        let mut small = args.clone();
+        small.max_message_mib = 16;
+        assert!(small.largest_admitted_plan_bytes(3) > small.max_message_bytes(), "16 MiB was too small for 3 raw 2048^2 frames");
     }
 }

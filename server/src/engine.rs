@@ -98,6 +98,7 @@ impl ModelSummary {
             action_noise_scale: Some(self.action_noise_scale),
             odometry_conditioning: self.odometry_conditioning,
             odometry_leg: self.odometry_leg,
+            max_message_bytes: u32::try_from(args.max_message_bytes()).unwrap_or(u32::MAX),
         }
     }
 
@@ -196,6 +197,19 @@ pub fn load(args: &ServerArgs) -> anyhow::Result<Loaded> {
     }
     let sha = worldfly_model::plan::model_sha256(dir).with_context(|| format!("hashing {}", dir.display()))?;
     let cfg = model.config();
+    let largest = args.largest_admitted_plan_bytes(cfg.history_length);
+    if largest > args.max_message_bytes() {
+        tracing::warn!(
+            "--max-message-mib {} is below the largest Plan the other limits admit ({} raw RGB8 frames at \
+             --max-frame-side {} and --max-instruction-bytes {}: {:.1} MiB); such a Plan fails with OUT_OF_RANGE \
+             before validation (PNG frames are smaller; or raise --max-message-mib)",
+            args.max_message_mib,
+            cfg.history_length,
+            args.max_frame_side,
+            args.max_instruction_bytes,
+            largest as f64 / (1 << 20) as f64
+        );
+    }
     let summary = ModelSummary {
         model_id: model_id(dir),
         model_sha256: sha,

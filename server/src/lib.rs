@@ -101,7 +101,7 @@ pub async fn start(args: ServerArgs) -> anyhow::Result<RunningServer> {
 
     let ready_state = Arc::new(ReadyState::default());
     let planner = PlannerService::new(ready_state.clone());
-    let max_message = args.max_message_mib.saturating_mul(1 << 20);
+    let max_message = args.max_message_bytes();
     let planner = tonic::service::interceptor::InterceptedService::new(
         PlannerServer::new(planner).max_decoding_message_size(max_message).max_encoding_message_size(max_message),
         auth::ApiKeyAuth::new(args.api_key.as_deref()),

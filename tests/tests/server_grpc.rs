@@ -380,3 +380,24 @@ async fn a_leg_odometry_model_requires_the_leg_distance_and_answers_by_it() {
     let along = c.plan(on_leg(Some(60.0))).await.unwrap().into_inner();
     assert_ne!(turned.actions, along.actions, "the leg distance must reach the plan");
 }
+
+/// Info reports the message cap; the default cap admits 3 raw RGB8 frames
+/// at the default --max-frame-side (2048), and a message over a smaller cap
+/// fails with OUT_OF_RANGE.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_message_cap_admits_raw_frames_at_the_largest_side() {
+    let model = tiny_model_dir();
+    let server = start_server(model.path(), |_| {}).await;
+    let mut c = client(server.grpc_addr).await;
+    let info = c.info(InfoRequest {}).await.unwrap().into_inner();
+    assert_eq!((info.max_message_bytes, info.max_frame_side), (40 << 20, 2048), "{info:?}");
+    let side = info.max_frame_side;
+    let resp = c.plan(request(rgb8_frames(side, side, 3))).await.expect("3 raw frames at the largest side are served");
+    assert_eq!(resp.into_inner().actions.len(), 4);
+
+    let capped = start_server(model.path(), |a| a.max_message_mib = 1).await;
+    let mut c = client(capped.grpc_addr).await;
+    assert_eq!(c.info(InfoRequest {}).await.unwrap().into_inner().max_message_bytes, 1 << 20);
+    let status = c.plan(request(rgb8_frames(600, 600, 3))).await.expect_err("3 MiB over a 1 MiB cap");
+    assert_eq!(status.code(), Code::OutOfRange, "{status:?}");
+}
