@@ -293,7 +293,24 @@ impl Benchmark {
 
 /// Bump when the meaning of cached episodes changes in a way the spot check
 /// below cannot see.
-const CACHE_VERSION: u32 = 2;
+const CACHE_VERSION: u32 = 3;
+
+/// A split cache file: the episodes and a checksum over them, so an episode
+/// changed anywhere in the file (the spot check regenerates only the first
+/// and last) is detected and the split regenerated.
+#[derive(serde::Serialize, serde::Deserialize)]
+struct CachedSplit<'a> {
+    /// [`episodes_checksum`] of `episodes`.
+    checksum: String,
+    episodes: std::borrow::Cow<'a, [Episode]>,
+}
+
+/// FNV-1a over the episodes' JSON (exact: the crate's serde_json round-trips
+/// floats), as 16 hex digits. Guards against an edited or damaged file, not
+/// against a forger.
+fn episodes_checksum(episodes: &[Episode]) -> Option<String> {
+    serde_json::to_string(episodes).ok().map(|json| format!("{:016x}", fnv1a(json.as_bytes())))
+}
 
 fn fnv1a(bytes: &[u8]) -> u64 {
     bytes.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ u64::from(*b)).wrapping_mul(0x0100_0000_01b3))
@@ -303,9 +320,10 @@ impl Benchmark {
     /// Generate through the split cache in `cache_dir` (the full `train`
     /// split takes minutes to plan). The file name carries a fingerprint of
     /// the maps, the sampling and expert settings, the split, seed and count;
-    /// on load, the first and last episodes are regenerated from their
-    /// candidate streams and compared, so a cache written by different
-    /// generator code is detected and replaced rather than used. Cache I/O
+    /// on load, the checksum over every episode is checked (an edited or
+    /// damaged file), and the first and last episodes are regenerated from
+    /// their candidate streams and compared (a cache written by different
+    /// generator code), so either is replaced rather than used. Cache I/O
     /// problems never fail generation (they are logged).
     fn generate_cached(
         &self,
@@ -331,10 +349,13 @@ impl Benchmark {
         let fingerprint = fnv1a(key.to_string().as_bytes());
         let path = cache_dir.join(format!("{}-seed{}-n{}-{:016x}.json", split.name(), seed, count, fingerprint));
         if let Ok(text) = std::fs::read_to_string(&path) {
-            match serde_json::from_str::<Vec<Episode>>(&text) {
-                Ok(eps) if eps.len() == count && self.spot_check(&eps, seed) => {
+            match serde_json::from_str::<CachedSplit>(&text) {
+                Ok(c) if c.episodes.len() == count
+                    && episodes_checksum(&c.episodes).as_deref() == Some(c.checksum.as_str())
+                    && self.spot_check(&c.episodes, seed) =>
+                {
                     progress(GenerationProgress { split, seed, accepted: count, count });
-                    return Ok(eps);
+                    return Ok(c.episodes.into_owned());
                 }
                 _ => tracing::warn!(path = %path.display(), "split cache is stale or unreadable; regenerating"),
             }
@@ -343,7 +364,9 @@ impl Benchmark {
         let write = || -> std::io::Result<()> {
             std::fs::create_dir_all(cache_dir)?;
             let tmp = path.with_extension("json.tmp");
-            std::fs::write(&tmp, serde_json::to_string(&eps).map_err(std::io::Error::other)?)?;
+            let checksum = episodes_checksum(&eps).ok_or_else(|| std::io::Error::other("episodes do not serialise"))?;
+            let file = CachedSplit { checksum, episodes: std::borrow::Cow::Borrowed(&eps) };
+            std::fs::write(&tmp, serde_json::to_string(&file).map_err(std::io::Error::other)?)?;
             std::fs::rename(&tmp, &path)
         };
         if let Err(e) = write() {
@@ -469,10 +492,19 @@ mod tests {
         cached_bench.cache_dir = Some(dir.path().to_path_buf());
         assert_eq!(cached_bench.generate(Split::Hard, 1, 4).unwrap(), hard);
         let file = std::fs::read_dir(dir.path()).unwrap().next().unwrap().unwrap().path();
+        let written = std::fs::read_to_string(&file).unwrap();
         let mut tampered = hard.clone();
         tampered[0].instruction = "stale".into();
         std::fs::write(&file, serde_json::to_string(&tampered).unwrap()).unwrap();
         assert_eq!(cached_bench.generate(Split::Hard, 1, 4).unwrap(), hard);
+        assert_eq!(std::fs::read_to_string(&file).unwrap(), written, "a stale file is rewritten");
+        // An episode edited in the middle, which the spot check of the first
+        // and last would miss, fails the checksum.
+        let mut edited: serde_json::Value = serde_json::from_str(&written).unwrap();
+        edited["episodes"][1]["goal"][0] = serde_json::json!(1.5);
+        std::fs::write(&file, edited.to_string()).unwrap();
+        assert_eq!(cached_bench.generate(Split::Hard, 1, 4).unwrap(), hard);
+        assert_eq!(std::fs::read_to_string(&file).unwrap(), written, "an edited file is rewritten");
         // Another seed's TEST-EASY shares no episode with the canonical
         // train split either (drawn without that rule, it would).
         let canonical_train = b.generate(Split::Train, CANONICAL_SEED, b.train_episodes).unwrap();
