@@ -244,6 +244,8 @@ fn next_batch(shared: &Shared) -> Option<Vec<Pending>> {
     let config = &shared.config;
     let mut state = shared.lock();
     loop {
+        // Dead jobs first: the batch waits by the clock of the oldest live job.
+        purge_dead(&mut state.queue, Instant::now());
         if let Some(first) = state.queue.front() {
             let steps = first.job.denoising_steps;
             let wait_until = first.enqueued + config.batch_wait;
