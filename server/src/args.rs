@@ -129,7 +129,7 @@ impl ServerArgs {
     /// plus 64 KiB for the other fields and the protobuf framing.
     pub fn largest_admitted_plan_bytes(&self, history_length: usize) -> usize {
         let side = self.max_frame_side as usize;
-        history_length.saturating_mul(side).saturating_mul(side).saturating_mul(3) + self.max_instruction_bytes + (64 << 10)
+        history_length.saturating_mul(side).saturating_mul(side).saturating_mul(3).saturating_add(self.max_instruction_bytes).saturating_add(64 << 10)
     }
 
     /// Refuse flag values the server cannot run with, naming the flag, before
