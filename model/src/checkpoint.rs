@@ -193,8 +193,9 @@ pub fn mmap_tracked_var_builder(files: &[PathBuf], device: &Device) -> Result<(V
 
 
 /// SHA-256 over a model directory: for every regular file (recursively, in
-/// byte order of the relative path, hidden temp files skipped) its relative
-/// path, a NUL, its length (u64 LE) and its bytes. Identifies the model in the
+/// byte order of the relative path, hidden temp files skipped; a symlink to a
+/// file counts as that file, a symlink to a directory is refused) its
+/// relative path, a NUL, its length (u64 LE) and its bytes. Identifies the model in the
 /// server's Info response and in reports.
 pub fn model_sha256(dir: &Path) -> Result<String, ModelError> {
     let mut files = Vec::new();
@@ -229,7 +230,16 @@ fn collect_files(root: &Path, dir: &Path, out: &mut Vec<String>) -> Result<(), M
         if name.starts_with('.') {
             continue;
         }
-        let kind = entry.file_type().map_err(|e| ModelError::file(&path, e))?;
+        let mut kind = entry.file_type().map_err(|e| ModelError::file(&path, e))?;
+        if kind.is_symlink() {
+            // A linked weights file is part of the model like a copy would
+            // be (skipping it left the weights out of the hash); a linked
+            // directory could loop, and no model directory needs one.
+            kind = std::fs::metadata(&path).map_err(|e| ModelError::file(&path, e))?.file_type();
+            if kind.is_dir() {
+                return Err(ModelError::file(&path, "a symlink to a directory (link or copy the files instead)"));
+            }
+        }
         if kind.is_dir() {
             collect_files(root, &path, out)?;
         } else if kind.is_file() {
@@ -334,6 +344,24 @@ mod tests {
         write_atomic(&dir.path().join("a.json"), b"{ }").unwrap();
         assert_ne!(model_sha256(dir.path()).unwrap(), h1);
         assert_eq!(h1.len(), 64);
+    }
+
+    /// A directory of symlinks to a model's files hashes as the model (the
+    /// links were skipped, so every such directory hashed alike), follows
+    /// its targets' content, and a link to a directory is refused.
+    #[cfg(unix)]
+    #[test]
+    fn sha_follows_file_symlinks_and_refuses_directory_links() {
+        let (real, linked) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+        write_atomic(&real.path().join("model.safetensors"), b"weights").unwrap();
+        std::os::unix::fs::symlink(real.path().join("model.safetensors"), linked.path().join("model.safetensors")).unwrap();
+        let h = model_sha256(real.path()).unwrap();
+        assert_eq!(model_sha256(linked.path()).unwrap(), h);
+        write_atomic(&real.path().join("model.safetensors"), b"other weights").unwrap();
+        assert_ne!(model_sha256(linked.path()).unwrap(), h, "the link's target is hashed");
+        std::os::unix::fs::symlink(real.path(), linked.path().join("sub")).unwrap();
+        let e = model_sha256(linked.path()).unwrap_err().to_string();
+        assert!(e.contains("sub") && e.contains("symlink to a directory"), "{e}");
     }
 
     #[test]
