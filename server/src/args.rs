@@ -84,7 +84,10 @@ pub struct ServerArgs {
     /// Largest accepted / sent gRPC message, MiB. The default admits a Plan
     /// of 3 raw RGB8 frames at --max-frame-side (3 x 2048 x 2048 x 3 bytes =
     /// 36 MiB) with the longest instruction; a larger message fails with
-    /// OUT_OF_RANGE before validation.
+    /// OUT_OF_RANGE before validation. A message is buffered whole before
+    /// the queue admits it, so memory under a flood of large Plans is the
+    /// cap times the open HTTP/2 streams: lower it where clients send PNG
+    /// or small frames (224 x 224 RGB8 is 147 KiB a frame).
     #[arg(long, env = "WORLDFLY_MAX_MESSAGE_MIB", default_value_t = 40)]
     pub max_message_mib: usize,
     /// Largest accepted frame width or height, pixels.
@@ -113,6 +116,10 @@ pub struct ServerArgs {
 /// is far beyond any orchestrator's termination grace period, and it keeps
 /// the value a valid `Duration` (`inf` would panic converting).
 pub const MAX_SHUTDOWN_SECONDS: f64 = 3600.0;
+
+/// Largest accepted `--max-queue` (a million waiting Plans is far beyond
+/// any machine; Info's `max_queue` is a uint32).
+pub const MAX_QUEUE: usize = 1 << 20;
 
 /// Largest accepted `--max-message-mib` (4 GiB - 1 MiB: Info's
 /// `max_message_bytes` is a uint32).
@@ -154,6 +161,9 @@ impl ServerArgs {
             if value == 0 {
                 bail!("{flag} 0: must be at least 1");
             }
+        }
+        if self.max_queue > MAX_QUEUE {
+            bail!("--max-queue {}: must be at most {MAX_QUEUE} (Info reports it in a 32-bit field, and clients bound their Plans in flight by it)", self.max_queue);
         }
         if self.max_message_mib > MAX_MESSAGE_MIB {
             bail!("--max-message-mib {}: must be at most {MAX_MESSAGE_MIB} (Info reports the size in a 32-bit field)", self.max_message_mib);
@@ -208,6 +218,7 @@ mod tests {
             ("--drain-timeout NaN", Box::new(|a| a.drain_timeout = f64::NAN)),
             ("--shutdown-grace -1", Box::new(|a| a.shutdown_grace = -1.0)),
             ("--max-message-mib 4096", Box::new(|a| a.max_message_mib = 4096)),
+            ("--max-queue 1048577", Box::new(|a| a.max_queue = MAX_QUEUE + 1)),
         ];
         for (flag, set) in cases {
             let mut args = ServerArgs::for_model("m");
@@ -219,6 +230,7 @@ mod tests {
         args.denoising_steps = Some(200);
         args.drain_timeout = MAX_SHUTDOWN_SECONDS;
         args.max_message_mib = MAX_MESSAGE_MIB;
+        args.max_queue = MAX_QUEUE;
         assert!(args.check().is_ok(), "the limits themselves are accepted");
     }
 

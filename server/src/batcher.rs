@@ -244,7 +244,8 @@ fn next_batch(shared: &Shared) -> Option<Vec<Pending>> {
     let config = &shared.config;
     let mut state = shared.lock();
     loop {
-        // Dead jobs first: the batch waits by the clock of the oldest live job.
+        // Dead jobs first, so the batch takes its step count and its wait
+        // from a live job (the oldest one alive now).
         purge_dead(&mut state.queue, Instant::now());
         if let Some(first) = state.queue.front() {
             let steps = first.job.denoising_steps;

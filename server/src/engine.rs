@@ -93,7 +93,7 @@ impl ModelSummary {
                     description: p.description().to_string(),
                 })
                 .collect(),
-            max_queue: args.max_queue as u32,
+            max_queue: u32::try_from(args.max_queue).unwrap_or(u32::MAX),
             supports_future_frames: self.supports_future_frames,
             action_noise_scale: Some(self.action_noise_scale),
             odometry_conditioning: self.odometry_conditioning,

@@ -230,8 +230,9 @@ impl ServerPool {
                 })
                 .await?;
             if let Some(n) = admitted_plans(&info) {
-                // A second info_all keeps the first bound: a server's limits are flags, fixed while it runs.
-                let _ = self.servers[first].in_flight.set(Semaphore::new(n));
+                // The first Info's bound stays: a server restarted mid-run
+                // with a smaller --max-queue turns the excess back into retries.
+                let _ = self.servers[first].in_flight.set(Semaphore::new(n.min(Semaphore::MAX_PERMITS)));
             }
             out.push((self.servers[first].url.clone(), info));
         }

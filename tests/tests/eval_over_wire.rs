@@ -192,7 +192,7 @@ async fn the_summary_is_the_aggregate_of_the_episode_file() {
     server.wait().await.unwrap();
 }
 
-/// `--consensus 8` on 2 episodes sends 16 Plans at once; a server with a
+/// `--consensus 8` with 2 episodes in flight sends 16 Plans at once; a server with a
 /// queue of 1 and batches of 1 admits 1 to 3 of them. The client bounds its
 /// own Plans in flight by the server's Info, so the run finishes without a
 /// single RESOURCE_EXHAUSTED, even with retries off.
