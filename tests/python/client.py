@@ -75,6 +75,8 @@ def main():
         assert info.history_length == 3 and info.chunk_length == 4, f"info: {info}"
         assert len(info.action_space) == 10, "action table should have 10 rows"
         assert list(info.action_space[1].vector) == [0, 3, 0, 0, 0, 0, 0, 0]
+        # The message cap admits 3 raw RGB8 frames at the largest accepted side.
+        assert info.max_message_bytes >= 3 * info.max_frame_side ** 2 * 3, f"info: {info}"
 
         w, h = 32, 24
         frames = [pb.Frame(width=w, height=h, encoding=pb.FRAME_ENCODING_RGB8,
