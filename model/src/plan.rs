@@ -266,13 +266,14 @@ impl WorldFly {
         let corpus: Vec<String> = UNTRAINED_CORPUS.iter().map(|s| s.to_string()).collect();
         let tokenizer = InstructionTokenizer::train(&corpus, 120, 0).map_err(|e| ModelError::file(dir.join(TOKENIZER_FILE), e))?;
         cfg.text.vocab_size = cfg.text.vocab_size.max(tokenizer.vocab_size());
-        std::fs::create_dir_all(dir).map_err(|e| ModelError::file(dir, e))?;
         Self::random_init(cfg, tokenizer, &Device::Cpu, seed)?.save(dir)
     }
 
     /// Writes a model directory (`config.json`, `tokenizer.json`,
-    /// `model.safetensors` with every tensor). Only for models that own their
-    /// variables ([`WorldFly::random_init`]); the trainer uses [`save_model_dir`].
+    /// `model.safetensors` with every tensor) whole or not at all, into a new
+    /// or empty `dir` ([`save_model_dir`]). Only for models that own their
+    /// variables ([`WorldFly::random_init`]); the trainer assembles its model
+    /// directories itself (`trainer/src/atomic.rs`).
     pub fn save(&self, dir: &Path) -> Result<(), ModelError> {
         let varmap = self
             .varmap
@@ -593,10 +594,16 @@ impl WorldFly {
     }
 }
 
-/// Writes a model directory from a trainer's variables: `config.json`,
-/// `tokenizer.json`, and one `model.safetensors` with the tensors of all
-/// `varmaps` (e.g. the VAE's VarMap with `vae.*` names and the policy's with
-/// `text.*` / `transformer.*`). Every file is written atomically.
+/// Writes a model directory from variables: `config.json`, `tokenizer.json`,
+/// and one `model.safetensors` with the tensors of all `varmaps` (e.g. the
+/// VAE's VarMap with `vae.*` names and the policy's with `text.*` /
+/// `transformer.*`).
+///
+/// The directory appears whole or not at all: the files are written into a
+/// temporary sibling (`.NAME.tmp-PID`), synced, and the sibling is renamed to
+/// `dir`, so a kill or a failed write never leaves a directory that looks
+/// like a model but misses a file. `dir` must not exist or be empty; a
+/// directory that holds anything is refused, never overwritten in place.
 pub fn save_model_dir(
     dir: &Path,
     cfg: &WorldFlyConfig,
@@ -604,13 +611,47 @@ pub fn save_model_dir(
     varmaps: &[&VarMap],
 ) -> Result<(), ModelError> {
     cfg.validate()?;
-    std::fs::create_dir_all(dir).map_err(|e| ModelError::file(dir, e))?;
-    cfg.save(&dir.join(CONFIG_FILE))?;
-    let tok = dir.join(TOKENIZER_FILE);
-    let tmp = dir.join(format!(".{TOKENIZER_FILE}.tmp-{}", std::process::id()));
-    tokenizer.save(&tmp).map_err(|e| ModelError::file(&tok, e))?;
-    std::fs::rename(&tmp, &tok).map_err(|e| ModelError::file(&tok, e))?;
-    checkpoint::save_varmaps(&dir.join(checkpoint::MODEL_WEIGHTS), varmaps)
+    let name = dir
+        .file_name()
+        .ok_or_else(|| ModelError::file(dir, "a model directory needs a name (not `.`, `..` or `/`)"))?
+        .to_string_lossy()
+        .into_owned();
+    let existing_entries = match std::fs::read_dir(dir) {
+        Ok(entries) => Some(entries.count()),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
+        Err(e) => return Err(ModelError::file(dir, e)),
+    };
+    if existing_entries.is_some_and(|n| n > 0) {
+        return Err(ModelError::file(dir, "is not empty; a model directory is written whole into a new or empty directory (remove it or choose another path)"));
+    }
+    let parent = match dir.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+        _ => std::path::PathBuf::from("."),
+    };
+    std::fs::create_dir_all(&parent).map_err(|e| ModelError::file(&parent, e))?;
+    let tmp = parent.join(format!(".{name}.tmp-{}", std::process::id()));
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp).map_err(|e| ModelError::file(&tmp, e))?;
+    }
+    std::fs::create_dir(&tmp).map_err(|e| ModelError::file(&tmp, e))?;
+    let written = (|| {
+        cfg.save(&tmp.join(CONFIG_FILE))?;
+        let tok = tmp.join(TOKENIZER_FILE);
+        tokenizer.save(&tok).map_err(|e| ModelError::file(dir.join(TOKENIZER_FILE), e))?;
+        checkpoint::save_varmaps(&tmp.join(checkpoint::MODEL_WEIGHTS), varmaps)?;
+        for file in [tok, tmp.join(checkpoint::MODEL_WEIGHTS)] {
+            std::fs::File::open(&file).and_then(|f| f.sync_all()).map_err(|e| ModelError::file(&file, e))?;
+        }
+        if existing_entries.is_some() {
+            // An empty directory (e.g. a test's tempdir): replace it.
+            std::fs::remove_dir(dir).map_err(|e| ModelError::file(dir, e))?;
+        }
+        std::fs::rename(&tmp, dir).map_err(|e| ModelError::file(dir, e))
+    })();
+    if written.is_err() {
+        let _ = std::fs::remove_dir_all(&tmp);
+    }
+    written
 }
 
 /// SHA-256 of a model directory (see [`checkpoint::model_sha256`]).

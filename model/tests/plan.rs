@@ -256,3 +256,30 @@ fn action_noise_scale_zero_makes_actions_seed_independent() {
     let err = cfg.validate().unwrap_err().to_string();
     assert!(err.contains("action_noise_scale"), "{err}");
 }
+
+/// A model directory is written whole or not at all: a save that fails
+/// half-way (here at the weights, after the config and the tokenizer) leaves
+/// neither the directory nor its temporary sibling behind, and a directory
+/// that already holds something is refused by name, not overwritten.
+#[test]
+fn a_model_directory_appears_whole_or_not_at_all() {
+    let parent = tempfile::tempdir().unwrap();
+    let dir = parent.path().join("model");
+    let cfg = WorldFlyConfig::tiny();
+    let clash = candle_nn::VarMap::new();
+    clash.get((2,), "text.shared", candle_nn::Init::Const(0.0), candle_core::DType::F32, &Device::Cpu).unwrap();
+    let twice = [&clash, &clash];
+    let err = worldfly_model::save_model_dir(&dir, &cfg, &tokenizer(), &twice).err().expect("a name in two VarMaps must fail");
+    assert!(err.to_string().contains("two VarMaps"), "{err}");
+    let left: Vec<_> = std::fs::read_dir(parent.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
+    assert!(left.is_empty(), "a failed save left {left:?}");
+
+    WorldFly::random_init(cfg.clone(), tokenizer(), &Device::Cpu, 3).unwrap().save(&dir).unwrap();
+    let left: Vec<_> = std::fs::read_dir(parent.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
+    assert_eq!(left, vec![std::ffi::OsString::from("model")], "only the model directory, no temporary");
+    let sha = worldfly_model::model_sha256(&dir).unwrap();
+    let err = WorldFly::random_init(cfg, tokenizer(), &Device::Cpu, 4).unwrap().save(&dir).err().expect("a full directory is refused");
+    assert!(err.to_string().contains("not empty") && err.to_string().contains("model"), "{err}");
+    assert_eq!(worldfly_model::model_sha256(&dir).unwrap(), sha, "the refused save changed nothing");
+    WorldFly::load(&dir, &Device::Cpu).unwrap();
+}
