@@ -53,7 +53,9 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), ModelError> {
     })
 }
 
-fn temp_path(path: &Path) -> PathBuf {
+/// The temporary sibling `.NAME.tmp-PID` that an atomic write of `path` goes
+/// through before its rename.
+pub(crate) fn temp_path(path: &Path) -> PathBuf {
     let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
     path.with_file_name(format!(".{name}.tmp-{}", std::process::id()))
 }

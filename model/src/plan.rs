@@ -611,11 +611,9 @@ pub fn save_model_dir(
     varmaps: &[&VarMap],
 ) -> Result<(), ModelError> {
     cfg.validate()?;
-    let name = dir
-        .file_name()
-        .ok_or_else(|| ModelError::file(dir, "a model directory needs a name (not `.`, `..` or `/`)"))?
-        .to_string_lossy()
-        .into_owned();
+    if dir.file_name().is_none() {
+        return Err(ModelError::file(dir, "a model directory needs a name (not `.`, `..` or `/`)"));
+    }
     let existing_entries = match std::fs::read_dir(dir) {
         Ok(entries) => Some(entries.count()),
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
@@ -629,7 +627,7 @@ pub fn save_model_dir(
         _ => std::path::PathBuf::from("."),
     };
     std::fs::create_dir_all(&parent).map_err(|e| ModelError::file(&parent, e))?;
-    let tmp = parent.join(format!(".{name}.tmp-{}", std::process::id()));
+    let tmp = checkpoint::temp_path(dir);
     if tmp.exists() {
         std::fs::remove_dir_all(&tmp).map_err(|e| ModelError::file(&tmp, e))?;
     }
