@@ -4,7 +4,8 @@
 //!
 //! A checkpoint holds `model.safetensors` (trainable parameters),
 //! `optimizer.safetensors` (AdamW moments), `state.json` ([`TrainState`]:
-//! step, optimizer step count, schedule, RNG derivation, data cursor).
+//! step, optimizer step count, schedule, RNG derivation, data cursor), and
+//! with `--ema-decay` `ema.safetensors` (the weight average, [`crate::ema`]).
 //! [`verify`] checks the manifest before anything is loaded: a truncated or
 //! altered file, a missing file or a missing manifest is a
 //! [`TrainerError::CorruptCheckpoint`] naming the file, never a silent load

@@ -5,6 +5,7 @@
 //! * [`data`]: dataset index, the paper's samples, deterministic batches.
 //! * [`cache`]: the latent cache (stage c).
 //! * [`optim`]: AdamW with exportable state, global-norm clipping, schedule.
+//! * [`ema`]: the exponential moving average of the weights (`--ema-decay`).
 //! * [`checkpoint`]: atomic checkpoints with SHA-256 manifests.
 //! * [`init`]: seeded parameter initialisation.
 //! * [`atomic`]: crash-safe file and directory writes.
@@ -22,6 +23,7 @@ pub mod atomic;
 pub mod cache;
 pub mod checkpoint;
 pub mod data;
+pub mod ema;
 pub mod error;
 pub mod existing;
 pub mod init;

@@ -192,6 +192,14 @@ struct Args {
     /// with the work directory's tokenizer and VAE.
     #[arg(long, value_name = "MODEL_DIR")]
     init_from: Option<PathBuf>,
+    /// Validate, export and ship an exponential moving average of the
+    /// weights with this decay (e.g. 0.999: about the last 1,000 updates;
+    /// warmed up as min(D, (1 + n) / (10 + n))) instead of the last
+    /// iterate, as diffusion policies are usually sampled. Training itself
+    /// is unchanged; the average is checkpointed, and a resume with another
+    /// setting is refused [default: off, the last iterate; not in the paper].
+    #[arg(long, value_name = "D")]
+    ema_decay: Option<f64>,
     /// Testing aid: stop abruptly after this many updates (no checkpoint, no
     /// model directory), as a kill -9 would.
     #[arg(long, hide = true)]
@@ -246,6 +254,7 @@ fn main() -> anyhow::Result<()> {
         odometry_conditioning: a.odometry_conditioning,
         odometry_leg: a.odometry_leg,
         init_from: a.init_from,
+        ema_decay: a.ema_decay,
         halt_after_step: a.halt_after_step,
         progress: !a.no_progress,
     };

@@ -37,6 +37,7 @@ use crate::atomic;
 use crate::cache::{self, LatentStore};
 use crate::checkpoint;
 use worldfly_model::preprocess::rgb8_to_tensor;
+use crate::ema::{WeightAverage, EMA_WEIGHTS};
 use crate::data::{load_frame, rng_for, BatchSampler, DataCursor, Dataset, SampleRef, Stream};
 use worldfly_proto::odometry_feature_count;
 use crate::error::{Result, TrainerError};
@@ -173,6 +174,12 @@ pub struct RunConfig {
     /// its weights).
     #[serde(default)]
     pub init_from: Option<PathBuf>,
+    /// `--ema-decay D`: validate, export and ship an exponential moving
+    /// average of the weights instead of the last iterate (see
+    /// [`crate::ema`]; None: the last iterate, as every run before 24 Dec).
+    /// Training itself is unchanged. Recorded in every checkpoint.
+    #[serde(default)]
+    pub ema_decay: Option<f64>,
     /// Test hook simulating `kill -9`: stop right after this many updates,
     /// with no checkpoint and no model directory.
     pub halt_after_step: Option<u64>,
@@ -241,6 +248,11 @@ pub struct TrainState {
     /// (None in checkpoints before 22 Dec; their data cursor is still checked).
     #[serde(default)]
     pub holdout_fraction: Option<f64>,
+    /// `--ema-decay` of the run (None: no weight average, as every
+    /// checkpoint before 24 Dec); with it the checkpoint holds
+    /// `ema.safetensors`.
+    #[serde(default)]
+    pub ema_decay: Option<f64>,
 }
 
 fn default_lambda_action() -> f64 {
@@ -743,7 +755,11 @@ fn train_policy(
     let init_sha = init.as_ref().map(|(_, sha)| sha.clone());
     let vars = named_vars(&policy.varmap)?;
     let var_list: Vec<Var> = vars.iter().map(|(_, v)| v.clone()).collect();
+    // Made once the starting weights are in place (below).
+    let new_average = |vars: &[(String, Var)]| rc.ema_decay.map(|d| WeightAverage::new(vars, d)).transpose();
+    let averaged_vars = vars.clone();
     let mut opt = AdamW::new(vars, adamw)?;
+    let mut average: Option<WeightAverage> = None;
     let mut sampler = BatchSampler::new(samples.len(), rc.batch_size, rc.seed)?;
     let ckpt_root = rc.work_dir.join("checkpoints");
     let log_path = rc.work_dir.join("training_log.jsonl");
@@ -777,12 +793,24 @@ fn train_policy(
             expect("history_conditioning", state.history_conditioning == cfg.history_conditioning, switch(state.history_conditioning, "--history-conditioning"))?;
             expect("odometry_conditioning", state.odometry_conditioning == cfg.odometry_conditioning, switch(state.odometry_conditioning, "--odometry-conditioning"))?;
             expect("odometry_leg", state.odometry_leg == cfg.odometry_leg, switch(state.odometry_leg, "--odometry-leg"))?;
+            let ema_detail = state.ema_decay.map_or("no --ema-decay".into(), |d| format!("--ema-decay {d}"));
+            expect("ema_decay", state.ema_decay == rc.ema_decay, ema_detail)?;
             let init_detail = state.init_from_sha256.as_deref().map_or("fresh weights (no --init-from)".into(), |s| format!("--init-from weights of sha256 {s}"));
             expect("init_from", state.init_from_sha256 == init_sha, init_detail)?;
             load_into_varmap(&policy.varmap, &dir.join("model.safetensors"), device)?;
             let moments = candle_core::safetensors::load(dir.join("optimizer.safetensors"), device)
                 .map_err(|e| TrainerError::corrupt(dir, format!("unreadable optimizer.safetensors: {e}")))?;
             opt.load_state(&moments, state.optimizer_step)?;
+            average = new_average(&averaged_vars)?;
+            if let Some(avg) = &mut average {
+                let file = dir.join(EMA_WEIGHTS);
+                if !file.is_file() {
+                    return Err(TrainerError::corrupt(dir, format!("state.json records --ema-decay but there is no {EMA_WEIGHTS}")));
+                }
+                let shadows = candle_core::safetensors::load(&file, device)
+                    .map_err(|e| TrainerError::corrupt(dir, format!("unreadable {EMA_WEIGHTS}: {e}")))?;
+                avg.load(&shadows).map_err(|e| TrainerError::corrupt(dir, format!("{EMA_WEIGHTS}: {e}")))?;
+            }
             start = state.step;
             if rc.export_checkpoint {
                 eprintln!("[d] exporting {} (step {start} of {})", dir.display(), rc.steps);
@@ -801,6 +829,9 @@ fn train_policy(
                     samples_per_s: log.last().map(|e| e.samples_per_s),
                     validation: None,
                 };
+                if let Some(avg) = &average {
+                    avg.copy_into_vars()?;
+                }
                 return Ok((Some((policy, log)), summary));
             }
             eprintln!("[d] resuming from {} (step {start} of {})", dir.display(), rc.steps);
@@ -819,6 +850,9 @@ fn train_policy(
         load_into_varmap(&policy.varmap, weights, device)?;
         eprintln!("[d] starting from the weights of {} (sha256 {})", weights.display(), &sha[..12]);
     }
+    if start == 0 {
+        average = new_average(&averaged_vars)?;
+    }
     let mut log = if start > 0 { report::truncate_log(&log_path, start)? } else {
         if log_path.exists() {
             std::fs::remove_file(&log_path).map_err(|e| TrainerError::io(&log_path, e))?;
@@ -826,7 +860,7 @@ fn train_policy(
         Vec::new()
     };
 
-    let save = |step: u64, policy: &Policy, opt: &AdamW, sampler: &BatchSampler| -> Result<PathBuf> {
+    let save = |step: u64, policy: &Policy, opt: &AdamW, sampler: &BatchSampler, average: Option<&WeightAverage>| -> Result<PathBuf> {
         let state = TrainState {
             step,
             optimizer_step: opt.step_count(),
@@ -850,11 +884,15 @@ fn train_policy(
             odometry_leg: cfg.odometry_leg,
             init_from_sha256: init_sha.clone(),
             holdout_fraction: Some(rc.holdout_fraction),
+            ema_decay: rc.ema_decay,
         };
         checkpoint::write(&ckpt_root, step, rc.keep_checkpoints, |d| {
             mckpt::save_varmaps(&d.join("model.safetensors"), &[&policy.varmap])?;
             let moments: HashMap<String, Tensor> = opt.state_tensors();
             mckpt::save_tensors(&d.join("optimizer.safetensors"), &moments)?;
+            if let Some(avg) = average {
+                mckpt::save_tensors(&d.join(EMA_WEIGHTS), &avg.tensors())?;
+            }
             atomic::write_json(&d.join("state.json"), &state)
         })
     };
@@ -890,6 +928,9 @@ fn train_policy(
         }
         opt.step(&grads, lr)?;
         let done = step + 1;
+        if let Some(avg) = &mut average {
+            avg.update(done)?;
+        }
         window_samples += picks.len();
         first_loss.get_or_insert(l.total);
         ema = Some(ema.map_or(l.total, |e| 0.95 * e + 0.05 * l.total));
@@ -911,10 +952,14 @@ fn train_policy(
             return Ok((None, RunSummary { step: done, halted: true, model_dir: None, first_loss, last_loss: Some(l.total), samples_per_s: last_rate, validation: None }));
         }
         if done % rc.checkpoint_every.max(1) == 0 || done == rc.steps {
-            save(done, &policy, &opt, &sampler)?;
+            save(done, &policy, &opt, &sampler, average.as_ref())?;
         }
     }
     bar.finish();
+    if let Some(avg) = &average {
+        // What is validated and shipped from here on.
+        avg.copy_into_vars()?;
+    }
     let last_loss = log.last().map(|e| e.loss);
     eprintln!("[d] trained {} steps: loss {:?} -> {:?}", rc.steps, first_loss, last_loss);
     let summary = RunSummary { step: rc.steps, halted: false, model_dir: None, first_loss, last_loss, samples_per_s: last_rate, validation: None };

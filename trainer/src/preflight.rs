@@ -41,6 +41,9 @@ pub fn check(rc: &RunConfig) -> Result<()> {
             format!("must be in [0, 1) (a fraction: 0.05 holds out 5 % of the episodes), got {}", rc.holdout_fraction),
         ));
     }
+    if let Some(d) = rc.ema_decay {
+        crate::ema::validate_decay(d)?;
+    }
     check_out_path(&rc.out, &rc.work_dir)
 }
 

@@ -153,14 +153,7 @@ fn kill_and_resume_reproduces_the_uninterrupted_run() {
         assert_eq!(a.grad_norm, b.grad_norm, "grad norm differs at step {}", a.step);
     }
     // The resumed model equals the uninterrupted one bit for bit.
-    let wa = candle_core::safetensors::load(rc.out.join("model.safetensors"), &Device::Cpu).expect("weights");
-    let wb = candle_core::safetensors::load(reference.out.join("model.safetensors"), &Device::Cpu).expect("weights");
-    assert_eq!(wa.len(), wb.len());
-    for (name, ta) in &wa {
-        let tb = &wb[name];
-        let diff = (ta - tb).and_then(|d| d.abs()).and_then(|d| d.max_all()).and_then(|d| d.to_scalar::<f32>()).expect("diff");
-        assert_eq!(diff, 0.0, "{name} differs");
-    }
+    assert_eq!(max_weight_difference(&rc.out.join("model.safetensors"), &reference.out.join("model.safetensors")), 0.0, "the resumed weights differ");
 }
 
 #[test]
@@ -632,4 +625,79 @@ fn init_from_starts_from_a_trained_model_and_refuses_another_one() {
     std::fs::write(other.join("tokenizer.json"), b"{}").unwrap();
     let err = pipeline::run(&wrong, &Device::Cpu).expect_err("another tokenizer must be refused");
     assert!(err.to_string().contains("init_from") && err.to_string().contains("tokenizer.json"), "{err}");
+}
+
+/// Every tensor of two safetensors files, compared by name: the largest
+/// absolute difference over all of them (and the names must match).
+fn max_weight_difference(a: &Path, b: &Path) -> f32 {
+    let wa = candle_core::safetensors::load(a, &Device::Cpu).expect("weights a");
+    let wb = candle_core::safetensors::load(b, &Device::Cpu).expect("weights b");
+    let mut names_a: Vec<_> = wa.keys().collect();
+    let mut names_b: Vec<_> = wb.keys().collect();
+    names_a.sort();
+    names_b.sort();
+    assert_eq!(names_a, names_b, "{} and {} hold other tensors", a.display(), b.display());
+    wa.iter()
+        .map(|(name, ta)| (ta - &wb[name]).and_then(|d| d.abs()).and_then(|d| d.max_all()).and_then(|d| d.to_scalar::<f32>()).expect("diff"))
+        .fold(0.0, f32::max)
+}
+
+/// `--ema-decay` ships the weight average and leaves training alone: the
+/// losses and the last iterate (in the checkpoint) equal a run without it,
+/// the model directory's weights are the average, a kill and resume averages
+/// exactly as the uninterrupted run, an export ships the checkpoint's
+/// average, and a resume with another setting is refused by name.
+#[test]
+fn ema_decay_ships_the_weight_average_and_resumes_exactly() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let data = tmp.path().join("data");
+    common::make_dataset(&data, 4, 6);
+    let mut plain = common::tiny_run(&data, &tmp.path().join("plain"), 12);
+    plain.vae_steps = 4;
+    pipeline::run(&plain, &Device::Cpu).expect("run without the average");
+    let averaged_run = |name: &str| {
+        let mut rc = common::tiny_run(&data, &tmp.path().join(name), 12);
+        rc.vae_steps = 4;
+        rc.ema_decay = Some(0.9);
+        common::copy_stages(&plain.work_dir, &rc.work_dir);
+        rc
+    };
+    let whole = averaged_run("whole");
+    pipeline::run(&whole, &Device::Cpu).expect("run with the average");
+
+    let log = |rc: &RunConfig| read_log(&rc.work_dir.join("training_log.jsonl")).expect("log");
+    let (a, b) = (log(&plain), log(&whole));
+    assert_eq!(a.len(), b.len());
+    for (x, y) in a.iter().zip(&b) {
+        assert_eq!((x.loss, x.grad_norm), (y.loss, y.grad_norm), "training changed at step {}", x.step);
+    }
+    let last_checkpoint = |rc: &RunConfig, file: &str| rc.work_dir.join("checkpoints/step-00000012").join(file);
+    assert_eq!(max_weight_difference(&last_checkpoint(&whole, "model.safetensors"), &plain.out.join("model.safetensors")), 0.0, "the last iterate changed");
+    assert_eq!(max_weight_difference(&whole.out.join("model.safetensors"), &last_checkpoint(&whole, "ema.safetensors")), 0.0, "the model directory does not hold the average");
+    assert!(max_weight_difference(&whole.out.join("model.safetensors"), &plain.out.join("model.safetensors")) > 0.0, "the average equals the last iterate");
+    WorldFly::load(&whole.out, &Device::Cpu).expect("WorldFly::load of the averaged model");
+
+    // Killed after 8 updates (last checkpoint at 5), exported, then resumed.
+    let mut killed = averaged_run("killed");
+    killed.halt_after_step = Some(8);
+    pipeline::run(&killed, &Device::Cpu).expect("halted run");
+    killed.halt_after_step = None;
+    killed.resume = true;
+    let mut export = killed.clone();
+    export.export_checkpoint = true;
+    export.out = tmp.path().join("exported");
+    pipeline::run(&export, &Device::Cpu).expect("export");
+    let step5 = killed.work_dir.join("checkpoints/step-00000005/ema.safetensors");
+    assert_eq!(max_weight_difference(&export.out.join("model.safetensors"), &step5), 0.0, "an export ships the checkpoint's average");
+    for other in [None, Some(0.99)] {
+        let mut changed = killed.clone();
+        changed.ema_decay = other;
+        let err = pipeline::run(&changed, &Device::Cpu).expect_err("another --ema-decay must be refused on resume");
+        assert!(matches!(err, TrainerError::Config { field: "ema_decay", .. }) && err.to_string().contains("--ema-decay 0.9"), "{err}");
+    }
+    assert_eq!(pipeline::run(&killed, &Device::Cpu).expect("resumed run").step, 12);
+    assert_eq!(max_weight_difference(&killed.out.join("model.safetensors"), &whole.out.join("model.safetensors")), 0.0, "the resumed average differs");
+
+    // A decay outside (0, 1) is refused before any stage.
+    refused_before_any_stage(tmp.path(), &data, |r| r.ema_decay = Some(1.0), "ema_decay");
 }

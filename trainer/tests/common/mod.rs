@@ -53,6 +53,7 @@ pub fn tiny_run(data: &Path, root: &Path, steps: u64) -> RunConfig {
         odometry_conditioning: false,
         odometry_leg: false,
         init_from: None,
+        ema_decay: None,
         halt_after_step: None,
         progress: false,
     }
