@@ -176,7 +176,7 @@ pub struct RunConfig {
     pub init_from: Option<PathBuf>,
     /// `--ema-decay D`: validate, export and ship an exponential moving
     /// average of the weights instead of the last iterate (see
-    /// [`crate::ema`]; None: the last iterate, as every run before 24 Dec).
+    /// [`crate::ema`]; None: the last iterate, as every run before 23 Dec, night).
     /// Training itself is unchanged. Recorded in every checkpoint.
     #[serde(default)]
     pub ema_decay: Option<f64>,
@@ -249,7 +249,7 @@ pub struct TrainState {
     #[serde(default)]
     pub holdout_fraction: Option<f64>,
     /// `--ema-decay` of the run (None: no weight average, as every
-    /// checkpoint before 24 Dec); with it the checkpoint holds
+    /// checkpoint before 23 Dec, night); with it the checkpoint holds
     /// `ema.safetensors`.
     #[serde(default)]
     pub ema_decay: Option<f64>,
@@ -902,7 +902,7 @@ fn train_policy(
     let t0 = Instant::now();
     let mut window_t = Instant::now();
     let mut window_samples = 0usize;
-    let mut ema: Option<f64> = None;
+    let mut smoothed_loss: Option<f64> = None;
     let mut last_rate = None;
     let first_loss = log.first().map(|e| e.loss);
     let mut first_loss = first_loss;
@@ -933,7 +933,7 @@ fn train_policy(
         }
         window_samples += picks.len();
         first_loss.get_or_insert(l.total);
-        ema = Some(ema.map_or(l.total, |e| 0.95 * e + 0.05 * l.total));
+        smoothed_loss = Some(smoothed_loss.map_or(l.total, |e| 0.95 * e + 0.05 * l.total));
         // Step 1 always: the run's first loss is in the log, so a resumed run
         // reports the same first_loss as an uninterrupted one.
         if done == 1 || done % rc.log_every.max(1) == 0 || done == rc.steps {
@@ -944,7 +944,7 @@ fn train_policy(
             log.push(entry);
             window_t = Instant::now();
             window_samples = 0;
-            bar.set_message(format!("loss {:.4} (ema {:.4}) lr {lr:.2e} {rate:.1} samples/s", l.total, ema.unwrap_or(l.total)));
+            bar.set_message(format!("loss {:.4} (ema {:.4}) lr {lr:.2e} {rate:.1} samples/s", l.total, smoothed_loss.unwrap_or(l.total)));
         }
         bar.set_position(done);
         if rc.halt_after_step == Some(done) {
