@@ -944,7 +944,7 @@ fn train_policy(
             log.push(entry);
             window_t = Instant::now();
             window_samples = 0;
-            bar.set_message(format!("loss {:.4} (ema {:.4}) lr {lr:.2e} {rate:.1} samples/s", l.total, smoothed_loss.unwrap_or(l.total)));
+            bar.set_message(format!("loss {:.4} (smoothed {:.4}) lr {lr:.2e} {rate:.1} samples/s", l.total, smoothed_loss.unwrap_or(l.total)));
         }
         bar.set_position(done);
         if rc.halt_after_step == Some(done) {
