@@ -23,6 +23,7 @@ use std::collections::HashMap;
 use candle_core::{Tensor, Var};
 
 use crate::error::{Result, TrainerError};
+use crate::optim::tensor_for_var;
 
 /// The shadow weights' file inside a checkpoint directory.
 pub const EMA_WEIGHTS: &str = "ema.safetensors";
@@ -84,11 +85,7 @@ impl WeightAverage {
     pub fn load(&mut self, tensors: &HashMap<String, Tensor>) -> Result<()> {
         let mut restored = Vec::with_capacity(self.slots.len());
         for (name, var, _) in &self.slots {
-            let t = tensors.get(name).ok_or_else(|| TrainerError::Run(format!("the weight average has no tensor {name}")))?;
-            if t.dims() != var.dims() {
-                return Err(TrainerError::Run(format!("weight-average tensor {name} has shape {:?}, the variable has {:?}", t.dims(), var.dims())));
-            }
-            restored.push(t.to_dtype(var.dtype())?.to_device(var.device())?);
+            restored.push(tensor_for_var(tensors, name, var, "the weight average")?);
         }
         for ((_, _, shadow), t) in self.slots.iter_mut().zip(restored) {
             *shadow = t;

@@ -155,19 +155,7 @@ impl AdamW {
     pub fn load_state(&mut self, tensors: &HashMap<String, Tensor>, step: u64) -> Result<()> {
         let mut restored = Vec::with_capacity(self.slots.len());
         for s in &self.slots {
-            let get = |k: String| -> Result<Tensor> {
-                let t = tensors
-                    .get(&k)
-                    .ok_or_else(|| TrainerError::Run(format!("optimizer state has no tensor {k}")))?;
-                if t.dims() != s.var.dims() {
-                    return Err(TrainerError::Run(format!(
-                        "optimizer tensor {k} has shape {:?}, the variable has {:?}",
-                        t.dims(),
-                        s.var.dims()
-                    )));
-                }
-                Ok(t.to_dtype(s.var.dtype())?.to_device(s.var.device())?)
-            };
+            let get = |k: String| tensor_for_var(tensors, &k, &s.var, "optimizer state");
             restored.push((get(format!("m.{}", s.name))?, get(format!("v.{}", s.name))?));
         }
         for (s, (m, v)) in self.slots.iter_mut().zip(restored) {
@@ -177,6 +165,17 @@ impl AdamW {
         self.step = step;
         Ok(())
     }
+}
+
+/// The tensor `key` of a saved state (`what`: "optimizer state", "weight
+/// average", for the error), checked to have `var`'s shape and converted to
+/// its dtype and device; a missing tensor or another shape is an error.
+pub(crate) fn tensor_for_var(tensors: &HashMap<String, Tensor>, key: &str, var: &Var, what: &str) -> Result<Tensor> {
+    let t = tensors.get(key).ok_or_else(|| TrainerError::Run(format!("{what} has no tensor {key}")))?;
+    if t.dims() != var.dims() {
+        return Err(TrainerError::Run(format!("{what} tensor {key} has shape {:?}, the variable has {:?}", t.dims(), var.dims())));
+    }
+    Ok(t.to_dtype(var.dtype())?.to_device(var.device())?)
 }
 
 /// Scales every gradient of `vars` in place so that their global L2 norm is
