@@ -306,15 +306,23 @@ fn named_vars(varmap: &VarMap) -> Result<Vec<(String, Var)>> {
     Ok(v)
 }
 
+/// Sets every variable of `varmap` from the weights file `path`. Every
+/// tensor is checked (present, same shape) before the first variable is
+/// set, so a refused file leaves the model as it was.
 fn load_into_varmap(varmap: &VarMap, path: &Path, device: &Device) -> Result<()> {
     let tensors = candle_core::safetensors::load(path, device)
         .map_err(|e| TrainerError::corrupt(path, format!("unreadable safetensors: {e}")))?;
+    let mut checked = Vec::new();
     for (name, var) in named_vars(varmap)? {
         let t = tensors.get(&name).ok_or_else(|| TrainerError::corrupt(path, format!("no tensor {name}")))?;
         if t.dims() != var.dims() {
             return Err(TrainerError::corrupt(path, format!("tensor {name} has shape {:?}, the model needs {:?}", t.dims(), var.dims())));
         }
-        var.set(&t.to_dtype(var.dtype())?)?;
+        let t = t.to_dtype(var.dtype())?;
+        checked.push((var, t));
+    }
+    for (var, t) in checked {
+        var.set(&t)?;
     }
     Ok(())
 }
@@ -964,4 +972,39 @@ fn train_policy(
     eprintln!("[d] trained {} steps: loss {:?} -> {:?}", rc.steps, first_loss, last_loss);
     let summary = RunSummary { step: rc.steps, halted: false, model_dir: None, first_loss, last_loss, samples_per_s: last_rate, validation: None };
     Ok((Some((policy, log)), summary))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A weights file whose second tensor has the wrong shape is refused
+    /// as corrupt, and the first variable keeps its value: nothing is set
+    /// before every tensor has been checked.
+    #[test]
+    fn a_refused_weights_file_leaves_the_model_as_it_was() {
+        let device = Device::Cpu;
+        let varmap = VarMap::new();
+        let a = varmap.get((2,), "a", candle_nn::Init::Const(1.0), DType::F32, &device).unwrap();
+        varmap.get((3,), "b", candle_nn::Init::Const(1.0), DType::F32, &device).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("model.safetensors");
+        let saved = HashMap::from([
+            ("a".to_string(), Tensor::new(&[5f32, 6.], &device).unwrap()),
+            ("b".to_string(), Tensor::new(&[5f32, 6.], &device).unwrap()),
+        ]);
+        candle_core::safetensors::save(&saved, &path).unwrap();
+        match load_into_varmap(&varmap, &path, &device) {
+            Err(TrainerError::CorruptCheckpoint { reason, .. }) => assert!(reason.contains("tensor b has shape [2]"), "{reason}"),
+            other => panic!("expected a corrupt-checkpoint refusal, got {other:?}"),
+        }
+        assert_eq!(a.to_vec1::<f32>().unwrap(), vec![1., 1.], "the refused file changed a variable");
+        let good = HashMap::from([
+            ("a".to_string(), Tensor::new(&[5f32, 6.], &device).unwrap()),
+            ("b".to_string(), Tensor::new(&[7f32, 8., 9.], &device).unwrap()),
+        ]);
+        candle_core::safetensors::save(&good, &path).unwrap();
+        load_into_varmap(&varmap, &path, &device).unwrap();
+        assert_eq!(a.to_vec1::<f32>().unwrap(), vec![5., 6.]);
+    }
 }
