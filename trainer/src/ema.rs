@@ -85,7 +85,8 @@ impl WeightAverage {
     pub fn load(&mut self, tensors: &HashMap<String, Tensor>) -> Result<()> {
         let mut restored = Vec::with_capacity(self.slots.len());
         for (name, var, _) in &self.slots {
-            restored.push(tensor_for_var(tensors, name, var, "the weight average")?);
+            let refuse = |problem: String| TrainerError::Run(format!("the weight average: {problem}"));
+            restored.push(tensor_for_var(tensors, name, var, refuse)?);
         }
         for ((_, _, shadow), t) in self.slots.iter_mut().zip(restored) {
             *shadow = t;
@@ -148,7 +149,10 @@ mod tests {
         assert_eq!(b.tensors()["w"].to_vec1::<f32>()?, a.tensors()["w"].to_vec1::<f32>()?);
         assert!(b.load(&HashMap::new()).is_err());
         let wrong = HashMap::from([("w".to_string(), Tensor::zeros(3, candle_core::DType::F32, &Device::Cpu)?)]);
-        assert!(b.load(&wrong).is_err());
+        match b.load(&wrong) {
+            Err(TrainerError::Run(msg)) => assert_eq!(msg, "the weight average: tensor w has shape [3], the variable has [2]"),
+            other => panic!("expected the shape mismatch named, got {other:?}"),
+        }
         for bad in [0.0, 1.0, -0.5, f64::NAN] {
             let err = WeightAverage::new(&[("w".into(), w.clone())], bad).err().map(|e| e.to_string()).unwrap_or_default();
             assert!(err.contains("ema_decay"), "{bad}: {err}");

@@ -155,7 +155,8 @@ impl AdamW {
     pub fn load_state(&mut self, tensors: &HashMap<String, Tensor>, step: u64) -> Result<()> {
         let mut restored = Vec::with_capacity(self.slots.len());
         for s in &self.slots {
-            let get = |k: String| tensor_for_var(tensors, &k, &s.var, "optimizer state");
+            let refuse = |problem: String| TrainerError::Run(format!("optimizer state: {problem}"));
+            let get = |k: String| tensor_for_var(tensors, &k, &s.var, refuse);
             restored.push((get(format!("m.{}", s.name))?, get(format!("v.{}", s.name))?));
         }
         for (s, (m, v)) in self.slots.iter_mut().zip(restored) {
@@ -167,13 +168,22 @@ impl AdamW {
     }
 }
 
-/// The tensor `key` of a saved state (`what`: "optimizer state", "weight
-/// average", for the error), checked to have `var`'s shape and converted to
-/// its dtype and device; a missing tensor or another shape is an error.
-pub(crate) fn tensor_for_var(tensors: &HashMap<String, Tensor>, key: &str, var: &Var, what: &str) -> Result<Tensor> {
-    let t = tensors.get(key).ok_or_else(|| TrainerError::Run(format!("{what} has no tensor {key}")))?;
+/// The tensor `key` of a saved state, checked to have `var`'s shape and
+/// converted to its dtype and device. A missing tensor or another shape is
+/// refused as `refuse(problem)`, so each caller names what it read in its
+/// own error (the optimizer state and the weight average a
+/// [`TrainerError::Run`], a weights file a corrupt checkpoint naming it);
+/// `problem` reads "no tensor K" or "tensor K has shape [..], the variable
+/// has [..]". The one check every restore of saved tensors goes through.
+pub(crate) fn tensor_for_var(
+    tensors: &HashMap<String, Tensor>,
+    key: &str,
+    var: &Var,
+    refuse: impl Fn(String) -> TrainerError,
+) -> Result<Tensor> {
+    let t = tensors.get(key).ok_or_else(|| refuse(format!("no tensor {key}")))?;
     if t.dims() != var.dims() {
-        return Err(TrainerError::Run(format!("{what} tensor {key} has shape {:?}, the variable has {:?}", t.dims(), var.dims())));
+        return Err(refuse(format!("tensor {key} has shape {:?}, the variable has {:?}", t.dims(), var.dims())));
     }
     Ok(t.to_dtype(var.dtype())?.to_device(var.device())?)
 }
@@ -314,7 +324,10 @@ mod tests {
         assert_eq!(a, b);
         let mut partial = state.clone();
         partial.remove("v.w");
-        assert!(opt2.load_state(&partial, 1).is_err());
+        match opt2.load_state(&partial, 1) {
+            Err(TrainerError::Run(msg)) => assert_eq!(msg, "optimizer state: no tensor v.w"),
+            other => panic!("expected the missing moment named, got {other:?}"),
+        }
         Ok(())
     }
 

@@ -44,7 +44,7 @@ use crate::error::{Result, TrainerError};
 use crate::existing::{self, OutState};
 use crate::settings_diff::differing_fields;
 use crate::init::seeded_var_builder;
-use crate::optim::{clip_grad_norm, AdamW, AdamWConfig, LrSchedule};
+use crate::optim::{clip_grad_norm, tensor_for_var, AdamW, AdamWConfig, LrSchedule};
 use crate::report::{self, LogEntry};
 use crate::preflight;
 use crate::progress::StageProgress;
@@ -314,11 +314,7 @@ fn load_into_varmap(varmap: &VarMap, path: &Path, device: &Device) -> Result<()>
         .map_err(|e| TrainerError::corrupt(path, format!("unreadable safetensors: {e}")))?;
     let mut checked = Vec::new();
     for (name, var) in named_vars(varmap)? {
-        let t = tensors.get(&name).ok_or_else(|| TrainerError::corrupt(path, format!("no tensor {name}")))?;
-        if t.dims() != var.dims() {
-            return Err(TrainerError::corrupt(path, format!("tensor {name} has shape {:?}, the model needs {:?}", t.dims(), var.dims())));
-        }
-        let t = t.to_dtype(var.dtype())?;
+        let t = tensor_for_var(&tensors, &name, &var, |problem| TrainerError::corrupt(path, problem))?;
         checked.push((var, t));
     }
     for (var, t) in checked {
