@@ -474,6 +474,36 @@ mod tests {
         assert_eq!(p.drop_reason(now), Some(DropReason::ClientGone));
     }
 
+    #[test]
+    fn purging_keeps_the_live_jobs_in_arrival_order() {
+        // The oldest live job sets the next batch's step count and wait, so a
+        // purge must not reorder what it keeps.
+        let now = Instant::now();
+        let mut queue = VecDeque::new();
+        let mut listening = Vec::new();
+        for step in 0..6u32 {
+            let (reply, rx) = oneshot::channel();
+            let deadline = if step % 3 == 1 { Some(now) } else { None }; // 1 and 4 are late
+            queue.push_back(Pending { job: job(step, 1 + step % 2), enqueued: now, deadline, reply });
+            if step == 2 {
+                drop(rx); // 2's client went away
+            } else {
+                listening.push((step, rx));
+            }
+        }
+        purge_dead(&mut queue, now);
+        assert_eq!(queue.iter().map(|p| p.job.step).collect::<Vec<_>>(), vec![0, 3, 5]);
+        for (step, rx) in &mut listening {
+            match (*step, rx.try_recv()) {
+                (1 | 4, Ok(reply)) => assert!(matches!(reply.result, Err(PlanError::DeadlineExceeded { .. })), "job {step}"),
+                (0 | 3 | 5, Err(oneshot::error::TryRecvError::Empty)) => {}
+                (step, got) => panic!("job {step}: {got:?}"),
+            }
+        }
+        purge_dead(&mut queue, now); // nothing dead: the queue is left as it is
+        assert_eq!(queue.iter().map(|p| p.job.step).collect::<Vec<_>>(), vec![0, 3, 5]);
+    }
+
     #[tokio::test]
     async fn abandoned_and_late_jobs_free_their_queue_slots() {
         let (b, batches) = start(1, 1, 0, 300);
