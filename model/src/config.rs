@@ -92,7 +92,7 @@ pub struct WorldFlyConfig {
     /// Always `"worldfly"` (HF `model_type`).
     #[serde(default = "default_model_type")]
     pub model_type: String,
-    /// Preset the config was made from (`tiny`, `small`, `paper`, or custom).
+    /// Preset the config was made from (`tiny`, `small`, `medium`, `paper`, `paper-reduced`, or custom).
     pub preset: String,
     /// `worldfly` | `no-coupling` | `action-only`.
     pub variant: Variant,
@@ -297,6 +297,26 @@ impl WorldFlyConfig {
         }
     }
 
+    /// [`WorldFlyConfig::small`] made wider at the same depth: D_world 256
+    /// (4 heads of 64, small has 192), D_act 256 (4 heads of 64, small has
+    /// 128), 8 layers, a coupling block every 4; the same 64x64 frames, VAE
+    /// and T5, so a `small` run's tokenizer, VAE and latent cache serve it
+    /// unchanged. For asking whether the small policies are short of
+    /// capacity: action-only grows from 3.0 M to 11.3 M denoiser
+    /// parameters (a training step of 16 takes 2.4 times as long), WorldFly
+    /// from 9.9 M to 23.7 M (2.8 GFLOP per denoising step). Not bundled: a
+    /// plan costs 2.5-3 times the small one's.
+    pub fn medium() -> Self {
+        Self {
+            preset: "medium".into(),
+            d_world: 256,
+            d_act: 256,
+            world_heads: 4,
+            act_heads: 4,
+            ..Self::small()
+        }
+    }
+
     /// The paper's model: 224x224, LTX-Video latents 128 x 7 x 7 (patch 1: 49
     /// tokens per frame, 343 world tokens), T5 v1.1 XXL (4096-dim, 250
     /// tokens), D_world 2048 (16 heads), D_act 512 (8 heads), 28 layers,
@@ -376,11 +396,12 @@ impl WorldFlyConfig {
         match name {
             "tiny" => Ok(Self::tiny()),
             "small" => Ok(Self::small()),
+            "medium" => Ok(Self::medium()),
             "paper" => Ok(Self::paper()),
             "paper-reduced" => Ok(Self::paper_reduced()),
             other => Err(ModelError::config(
                 "preset",
-                format!("unknown preset {other:?} (tiny, small, paper, paper-reduced)"),
+                format!("unknown preset {other:?} (tiny, small, medium, paper, paper-reduced)"),
             )),
         }
     }
@@ -521,7 +542,7 @@ mod tests {
 
     #[test]
     fn presets_validate_and_round_trip_through_json() {
-        for name in ["tiny", "small", "paper", "paper-reduced"] {
+        for name in ["tiny", "small", "medium", "paper", "paper-reduced"] {
             let cfg = WorldFlyConfig::preset(name).unwrap();
             cfg.validate().unwrap();
             let json = serde_json::to_string_pretty(&cfg).unwrap();
@@ -543,6 +564,20 @@ mod tests {
         assert_eq!((p.denoising_steps, p.lambda_action), (50, 1.0));
         assert_eq!(p.dual_branch().world_tokens(), 7 * 49);
         assert_eq!(WorldFlyConfig::small().dual_branch().world_tokens(), 112);
+    }
+
+    #[test]
+    fn medium_is_small_made_wider_on_the_same_frames() {
+        let (small, medium) = (WorldFlyConfig::small(), WorldFlyConfig::medium());
+        assert_eq!((medium.d_world, medium.d_act, medium.num_layers, medium.coupling_every), (256, 256, small.num_layers, small.coupling_every));
+        // 64-dim heads in both branches, as in small.
+        assert_eq!((medium.d_world / medium.world_heads, medium.d_act / medium.act_heads), (64, 64));
+        // Everything a small run's work directory holds (tokenizer, VAE, latent cache) fits it unchanged.
+        assert_eq!((&medium.text, &medium.codec, medium.image_height, medium.image_width), (&small.text, &small.codec, small.image_height, small.image_width));
+        assert_eq!(medium.dual_branch().world_tokens(), small.dual_branch().world_tokens());
+        let widths_only = WorldFlyConfig { preset: "small".into(), d_world: small.d_world, d_act: small.d_act, world_heads: small.world_heads, act_heads: small.act_heads, ..medium.clone() };
+        assert_eq!(widths_only, small);
+        assert_eq!(WorldFlyConfig::preset("medium").unwrap(), medium);
     }
 
     #[test]

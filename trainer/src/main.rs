@@ -33,10 +33,11 @@ struct Args {
     /// are fitted on --data alone.
     #[arg(long, value_name = "DIR")]
     extra_data: Vec<PathBuf>,
-    /// Model preset: tiny (tests), small (bundled default, CPU-sized), paper
+    /// Model preset: tiny (tests), small (bundled default, CPU-sized),
+    /// medium (small made wider: D_world 256, D_act 256, same frames), paper
     /// (refused for now: its LTX-Video codec cannot be fitted by this
     /// trainer yet; `worldfly-model params --preset paper` sizes it).
-    #[arg(long, default_value = "small", value_parser = ["tiny", "small", "paper"])]
+    #[arg(long, default_value = "small", value_parser = ["tiny", "small", "medium", "paper"])]
     preset: String,
     /// worldfly (full), no-coupling (the paper's "w/o DB"), action-only (Pi-0-UAV-like).
     #[arg(long, default_value = "worldfly", value_parser = ["worldfly", "no-coupling", "action-only"])]

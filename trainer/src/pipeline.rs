@@ -66,14 +66,16 @@ pub struct PresetDefaults {
 
 impl PresetDefaults {
     /// `tiny`: seconds, for tests. `small`: sized for the 2-core CPU (about
-    /// two hours for the whole run). `paper`: the paper's appendix (40,000
-    /// steps, global batch 128, lr 3e-5).
+    /// two hours for the whole run); `medium` takes its schedule. `paper`:
+    /// the paper's appendix (40,000 steps, global batch 128, lr 3e-5).
     pub fn for_preset(preset: &str) -> Result<Self> {
         match preset {
             "tiny" => Ok(Self { steps: 40, batch_size: 8, lr: 3e-3, warmup_steps: 4, checkpoint_every: 10, log_every: 1, vae_steps: 30, vae_batch_size: 8, vae_lr: 2e-3 }),
             "small" => Ok(Self { steps: 600, batch_size: 16, lr: 5e-4, warmup_steps: 30, checkpoint_every: 50, log_every: 10, vae_steps: 250, vae_batch_size: 8, vae_lr: 1e-3 }),
+            // The small preset's schedule and frame pipeline: only the widths differ.
+            "medium" => Self::for_preset("small"),
             "paper" => Ok(Self { steps: 40_000, batch_size: 128, lr: 3e-5, warmup_steps: 1000, checkpoint_every: 1000, log_every: 50, vae_steps: 0, vae_batch_size: 32, vae_lr: 1e-4 }),
-            other => Err(TrainerError::config("preset", format!("unknown preset {other:?} (tiny, small, paper)"))),
+            other => Err(TrainerError::config("preset", format!("unknown preset {other:?} (tiny, small, medium, paper)"))),
         }
     }
 }
