@@ -44,8 +44,9 @@ enum Command {
     Stats(StatsArgs),
     /// Render frames per second at 224x224 and expert planning time per episode.
     Bench(BenchArgs),
-    /// Regenerate the report folder (maps, chart, report.md) of a finished run
-    /// from its episodes.jsonl and summary.json.
+    /// Regenerate the report folder (maps, chart, report.md, failures.json) of a
+    /// finished run from its episodes.jsonl and summary.json, and print where
+    /// its episodes fail (the start heading, where the expert's route was left).
     Report(ReportArgs),
     /// Paired comparison of two finished runs on the same episodes: A - B of
     /// NE, SR, OSR, SPL and collisions, each with its 95 % paired-bootstrap
@@ -538,7 +539,9 @@ fn report(args: ReportArgs) -> Result<()> {
     let episodes = split_episodes(&bench, split, args.seed.unwrap_or(recorded_seed), None)?;
     let maps: Vec<&crate::city::CityMap> = bench.contexts.iter().map(|c| &c.map).collect();
     let md = crate::report::write_run_report(&args.run, &episodes, &maps)?;
-    println!("report: {}", md.display());
+    let records = crate::eval::read_records(&args.run.join("episodes.jsonl"))?;
+    print!("{}", crate::failures::FailureBreakdown::of(&records, &episodes).markdown());
+    println!("\nreport: {}", md.display());
     Ok(())
 }
 

@@ -55,3 +55,4 @@ pub mod takeover;
 pub mod perturb;
 pub mod uncertainty;
 pub mod compare;
+pub mod failures;

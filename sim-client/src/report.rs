@@ -13,9 +13,11 @@
 //!   paper's path-length analysis);
 //! - `report.md`: the summary table (NE m, SR / OSR / SPL %, collision rate,
 //!   mean steps, ended-by counts, goal progress), the short / medium / long
-//!   breakdown, the chart, and one row per episode (with its goal progress)
-//!   linking its map (and its FPV frames when
-//!   `--save-frames` wrote them into `DIR/frames/`, see [`crate::frames_out`]).
+//!   breakdown, the chart, where the episodes fail (the start heading and
+//!   where the expert's route was left, [`crate::failures`]), and one row per
+//!   episode (with its goal progress) linking its map (and its FPV frames when
+//!   `--save-frames` wrote them into `DIR/frames/`, see [`crate::frames_out`]);
+//! - `failures.json`: that failure breakdown as JSON.
 //!
 //! Everything is drawn from the run's files plus the episodes and maps of the
 //! split: [`write_run_report`] reads `DIR/episodes.jsonl` and
@@ -30,6 +32,7 @@ use plotters::style::text_anchor::{HPos, Pos, VPos};
 
 use crate::city::CityMap;
 use crate::episodes::Episode;
+use crate::failures::FailureBreakdown;
 use crate::eval::{read_records, EvalError};
 use crate::metrics::{goal_progress, length_thirds, EndedBy, EpisodeRecord, GroupMetrics, Summary};
 use crate::uncertainty::RunIntervals;
@@ -40,6 +43,8 @@ pub const MAPS_DIR: &str = "maps";
 pub const LENGTH_CHART: &str = "sr_by_length.png";
 /// File name of the markdown report.
 pub const REPORT_MD: &str = "report.md";
+/// File name of the [`FailureBreakdown`] as JSON.
+pub const FAILURES_JSON: &str = "failures.json";
 
 /// Metres of free view around everything an episode map shows.
 const VIEW_PADDING_M: f64 = 25.0;
@@ -323,7 +328,7 @@ fn group_row(name: &str, range: &str, g: &GroupMetrics) -> String {
 
 /// The markdown text of the report. `frames` gives, per record, the markdown
 /// links to its saved frame sheets (none without `--save-frames`).
-fn markdown(summary: &Summary, records: &[EpisodeRecord], frames: &dyn Fn(&EpisodeRecord) -> Vec<String>) -> String {
+fn markdown(summary: &Summary, records: &[EpisodeRecord], failures: &FailureBreakdown, frames: &dyn Fn(&EpisodeRecord) -> Vec<String>) -> String {
     let mut s = String::new();
     let _ = writeln!(s, "# Evaluation report: {} / {}\n", summary.split, summary.policy);
     let _ = writeln!(s, "{} episodes, success radius {} m.", summary.episodes, summary.success_radius);
@@ -355,6 +360,7 @@ fn markdown(summary: &Summary, records: &[EpisodeRecord], frames: &dyn Fn(&Episo
         s.push_str(&group_row(name, &length_range(third), g));
     }
     let _ = writeln!(s, "\n![SR by path length]({LENGTH_CHART})\n");
+    let _ = writeln!(s, "{}", failures.markdown());
     s.push_str("## Episodes\n\nMaps: grey buildings, the expert path wide in light blue, the agent's path coloured by outcome ");
     s.push_str("(green success, red collision, orange stopped short, purple invalid action, brown step cap), ");
     s.push_str("black dot the start, green circle the success radius around the goal.\n\n");
@@ -417,8 +423,12 @@ pub fn write_report(
             .map(|(label, p)| format!("[{label}]({})", relative_link(dir, &p)))
             .collect()
     };
+    let failures = FailureBreakdown::of(records, episodes);
+    let json_path = dir.join(FAILURES_JSON);
+    let json = serde_json::to_string_pretty(&failures).map_err(|source| ReportError::Json { path: json_path.clone(), source })?;
+    std::fs::write(&json_path, json + "\n").map_err(io_err(&json_path))?;
     let path = dir.join(REPORT_MD);
-    std::fs::write(&path, markdown(summary, records, &frames)).map_err(io_err(&path))?;
+    std::fs::write(&path, markdown(summary, records, &failures, &frames)).map_err(io_err(&path))?;
     Ok(path)
 }
 
@@ -518,6 +528,11 @@ mod tests {
         assert!(md.contains("| NE (m) | SR (%) | OSR (%) | SPL (%)"));
         assert!(md.contains("| 100.0 |"), "the expert's SR: {md}");
         assert!(md.contains("Ended by: stop 2"));
+        // Where the episodes fail: the expert has its own heading and finishes.
+        assert!(md.contains("## Where the episodes fail") && md.contains("| finished (success) | 2 | 100.0 | 0 |"), "{md}");
+        let failures: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(md_path.with_file_name(FAILURES_JSON)).unwrap()).unwrap();
+        assert_eq!(failures["start_heading_right"]["successes"], 2);
         let targets = links(&md);
         assert_eq!(targets.len(), 5, "the chart, two maps, one FPV and one imagined sheet: {targets:?}");
         assert!(targets.contains(&format!("../frames/{}-imagined.png", eps[0].id)), "{targets:?}");
