@@ -7,7 +7,7 @@
 //! - **The start heading.** Every episode starts at an intersection looking
 //!   down one branch; the instruction names the branch to take ("make a
 //!   right turn ... onto Alder Street"), but not by how many 30-degree turns
-//!   (streets meet at any angle, so a right turn is 60, 90 or 120 degrees),
+//!   (streets meet at any angle, so a right turn is mostly 60 or 90 degrees),
 //!   which only the view shows. [`start_heading_error`] compares the
 //!   policy's heading when it first flies forward with the expert's, in
 //!   30-degree turns.
