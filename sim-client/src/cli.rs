@@ -102,6 +102,12 @@ struct EvalArgs {
     /// Step cap per episode.
     #[arg(long, default_value_t = DEFAULT_MAX_STEPS)]
     max_steps: usize,
+    /// Let the A* expert fly each episode's start turn (its actions before
+    /// its first forward move), then hand over to the policy: an oracle start
+    /// heading, to measure what the start turn costs (a diagnosis, not the
+    /// benchmark; recorded in summary.json, and `compare` notes it).
+    #[arg(long)]
+    expert_start: bool,
     /// Write DIR/episodes.jsonl and DIR/summary.json (a DIR that already
     /// holds episodes needs --resume).
     #[arg(long, value_name = "DIR")]
@@ -503,7 +509,7 @@ fn evaluate(args: EvalArgs) -> Result<()> {
             episode_seed: args.seed,
             // The expert reads no seed.
             policy_seed: (args.policy == PolicyKind::Random).then_some(args.policy_seed),
-            config: EvalConfig { max_steps: args.max_steps, success_radius: args.success_radius },
+            config: EvalConfig { max_steps: args.max_steps, success_radius: args.success_radius, expert_start: args.expert_start },
             out_dir: args.out.as_deref(),
             resume: args.resume,
             progress: Some(&progress),
@@ -583,7 +589,7 @@ impl<'a> RemoteRun<'a> {
     fn of_eval(args: &'a EvalArgs) -> Self {
         RemoteRun {
             server: &args.server,
-            config: EvalConfig { max_steps: args.max_steps, success_radius: args.success_radius },
+            config: EvalConfig { max_steps: args.max_steps, success_radius: args.success_radius, expert_start: args.expert_start },
             seed: args.seed,
             policy_seed: args.policy_seed,
             instructions: instruction_source(&args.llm),
@@ -775,7 +781,7 @@ fn takeover(args: TakeoverArgs) -> Result<()> {
     let progress = |done: usize, _total: usize, _r: &crate::metrics::EpisodeRecord| bar.set_position(done as u64);
     let run = RemoteRun {
         server: &args.server,
-        config: EvalConfig { max_steps: args.max_steps, success_radius: DEFAULT_SUCCESS_RADIUS },
+        config: EvalConfig { max_steps: args.max_steps, success_radius: DEFAULT_SUCCESS_RADIUS, expert_start: false },
         seed: args.seed,
         policy_seed: args.policy_seed,
         instructions: "templates".to_string(),

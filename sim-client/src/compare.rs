@@ -469,6 +469,12 @@ mod tests {
         assert_eq!(c.notes, ["--policy-seed 0 in A, 1 in B"]);
         assert!(c.table().contains("\n  note: the runs differ in --policy-seed 0 in A, 1 in B\n"), "{}", c.table());
         assert!(Comparison::of(&base, &base, 100, 0).unwrap().notes.is_empty());
+        // --expert-start is what one compares (with against without), so it
+        // is noted, also against a run from before the flag (which flew its
+        // own start).
+        let oracle = with("x", RunSettings { expert_start: true, ..recorded.clone() });
+        assert_eq!(Comparison::of(&oracle, &base, 100, 0).unwrap().notes, ["--expert-start true in A, false in B"]);
+        assert_eq!(Comparison::of(&oracle, &with("old", RunSettings::default()), 100, 0).unwrap().notes, ["--expert-start true in A, false in B"]);
     }
 
     #[test]

@@ -90,6 +90,18 @@ pub struct Episode {
 }
 
 impl Episode {
+    /// The expert's actions before its first forward move: the turn (and
+    /// any side steps) at the start intersection that sets the heading of
+    /// the first leg. The whole demonstration when it never flies forward.
+    pub fn start_turn(&self) -> &[Primitive] {
+        let k = self
+            .expert_actions
+            .iter()
+            .position(|&a| matches!(a, Primitive::Forward3m | Primitive::Forward6m | Primitive::Forward9m))
+            .unwrap_or(self.expert_actions.len());
+        &self.expert_actions[..k]
+    }
+
     /// Poses before each expert action (`[0]` is the start), by pure kinematics:
     /// the demonstration was collision-checked when it was planned.
     pub fn expert_poses(&self) -> Vec<Pose> {

@@ -46,11 +46,16 @@ pub trait Camera: Sync {
 pub struct EvalConfig {
     pub max_steps: usize,
     pub success_radius: f64,
+    /// `--expert-start`: the A* expert flies each episode's start turn (its
+    /// actions before its first forward move), then the policy takes over.
+    /// An intervention for diagnosis (does a right start heading finish the
+    /// route?), not the benchmark: recorded in `summary.json`.
+    pub expert_start: bool,
 }
 
 impl Default for EvalConfig {
     fn default() -> Self {
-        EvalConfig { max_steps: DEFAULT_MAX_STEPS, success_radius: DEFAULT_SUCCESS_RADIUS }
+        EvalConfig { max_steps: DEFAULT_MAX_STEPS, success_radius: DEFAULT_SUCCESS_RADIUS, expert_start: false }
     }
 }
 
@@ -70,7 +75,9 @@ pub struct EpisodeRunner<'a> {
 
 impl<'a> EpisodeRunner<'a> {
     /// Start the episode. With a camera, the first frame is rendered now and
-    /// repeated to fill the history.
+    /// repeated to fill the history. With [`EvalConfig::expert_start`] the
+    /// expert's start turn is flown now (its steps count, its frames fill
+    /// the history), so the policy's first observation follows it.
     pub fn new(episode: &'a Episode, kin: Kinematics<'a>, camera: Option<&'a dyn Camera>, config: EvalConfig) -> Self {
         let pose = episode.start;
         let mut r = EpisodeRunner {
@@ -89,6 +96,11 @@ impl<'a> EpisodeRunner<'a> {
             let f = Arc::new(cam.render(&pose));
             for _ in 0..HISTORY_FRAMES {
                 r.frames.push_back(f.clone());
+            }
+        }
+        if config.expert_start {
+            for &a in episode.start_turn() {
+                r.apply(&ActionChunk::Primitives(vec![a]));
             }
         }
         r
@@ -305,7 +317,12 @@ pub fn run_split<'w>(
     world: &WorldFn<'w>,
 ) -> Result<Summary, EvalError> {
     let name = policy.name().to_string();
-    let settings = RunSettings { max_steps: Some(run.config.max_steps), policy_seed: run.policy_seed, ..RunSettings::default() };
+    let settings = RunSettings {
+        max_steps: Some(run.config.max_steps),
+        policy_seed: run.policy_seed,
+        expert_start: run.config.expert_start,
+        ..RunSettings::default()
+    };
     let info = RunInfo {
         split: run.split,
         policy: &name,
@@ -695,6 +712,36 @@ mod tests {
         assert!((last.turned_deg - 90.0).abs() < 1e-3, "{last:?}");
     }
 
+    /// `--expert-start`: the expert's turn and side step before its first
+    /// forward move are flown (and counted) before the policy's first
+    /// action; nothing of the rest of the demonstration is.
+    #[test]
+    fn the_expert_start_flies_the_start_turn_then_hands_over() {
+        let world = Boxes(vec![]);
+        let kin = Kinematics::new(&world, 1.0);
+        use Primitive::*;
+        let ep = episode(vec![TurnLeft30, Left3m, TurnLeft30, Forward9m, TurnLeft30, Forward9m, Stop], [30.0, 20.0, 10.0]);
+        assert_eq!(ep.start_turn(), [TurnLeft30, Left3m, TurnLeft30]);
+        let mut p = Scripted(vec![ActionChunk::Primitives(vec![Stop])], 0);
+        let expert_start = EvalConfig { expert_start: true, ..EvalConfig::default() };
+        let r = run_episode(&mut p, &ep, kin, None, expert_start).unwrap();
+        assert_eq!((r.ended_by, r.steps), (EndedBy::Stop, 4), "three expert steps, then the policy's Stop");
+        assert_eq!(r.positions.len(), 4, "a pose per executed step, the start first");
+        let [x, y, _] = *r.positions.last().unwrap();
+        assert!((x.hypot(y) - 3.0).abs() < 1e-9, "the turns move nowhere, the side step 3 m: {:?}", r.positions);
+        assert!((r.yaws.last().unwrap() - 60f64.to_radians()).abs() < 1e-9, "{:?}", r.yaws);
+        let own = run_episode(&mut p, &ep, kin, None, EvalConfig::default()).unwrap();
+        assert_eq!((own.steps, own.positions.len()), (1, 1), "without the flag the policy starts at the start");
+        // The expert's start turn ends where its demonstration's first forward move begins.
+        let poses = ep.expert_poses();
+        assert!((r.positions[3][0] - poses[3].position[0]).abs() < 1e-9 && (r.yaws[3] - poses[3].yaw).abs() < 1e-9);
+        // A demonstration that never flies forward is flown whole (its Stop included).
+        let hover = episode(vec![TurnLeft30, Stop], [0.0, 0.0, 10.0]);
+        assert_eq!(hover.start_turn(), [TurnLeft30, Stop]);
+        let r = run_episode(&mut p, &hover, kin, None, expert_start).unwrap();
+        assert_eq!((r.ended_by, r.steps, r.success), (EndedBy::Stop, 2, true));
+    }
+
     #[test]
     fn a_collision_ends_the_episode_at_the_last_safe_position() {
         let world = Boxes(vec![[14.0, -20.0, 16.0, 20.0, 50.0]]);
@@ -893,6 +940,8 @@ mod tests {
         assert!(e.contains("--max-steps 100 (this run: 50)"), "{e}");
         let e = refused(&EvalRun { config: EvalConfig { success_radius: 20.0, ..run.config }, ..resumed }, &mut RandomPolicy::new(0), &eps);
         assert!(e.contains("--success-radius 12 (this run: 20)"), "{e}");
+        let e = refused(&EvalRun { config: EvalConfig { expert_start: true, ..run.config }, ..resumed }, &mut RandomPolicy::new(0), &eps);
+        assert!(e.contains("--expert-start false (this run: true)"), "{e}");
         // The same settings over fewer episodes: easy-0001 would be summed in.
         let err = run_split(&resumed, &mut RandomPolicy::new(0), &eps[..1], &lookup).unwrap_err();
         assert!(matches!(&err, EvalError::NotInSplit { id, count: 1, .. } if id == "easy-0001"), "{err}");

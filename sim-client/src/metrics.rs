@@ -253,6 +253,11 @@ pub struct RunSettings {
     /// `templates`, or `llm MODEL at ENDPOINT` (`--llm-endpoint`, `--llm-model`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub instructions: Option<String>,
+    /// `--expert-start` ([`crate::eval::EvalConfig::expert_start`]). Unlike
+    /// the others an absent value is known: runs before the flag existed
+    /// flew their own start, so absent is `false` and is compared.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub expert_start: bool,
 }
 
 /// One setting two runs recorded differently: the flag, this side's value, the other's.
@@ -281,6 +286,7 @@ impl RunSettings {
             differ("--policy-seed", &self.policy_seed, &other.policy_seed),
             differ("--imagination-metrics", &self.imagination_metrics, &other.imagination_metrics),
             differ("--llm-endpoint / --llm-model", &self.instructions, &other.instructions),
+            differ("--expert-start", &Some(self.expert_start), &Some(other.expert_start)),
         ]
         .into_iter()
         .flatten()
@@ -559,6 +565,9 @@ impl Summary {
             "split {}{seed} | policy {} | {} episodes | success radius {} m\n",
             self.split, self.policy, self.episodes, self.success_radius
         ));
+        if self.settings.expert_start {
+            s.push_str("--expert-start: the A* expert flew each start turn (a diagnosis, not the benchmark)\n");
+        }
         s.push_str("  NE (m)   SR (%)  OSR (%)  SPL (%)  Coll (%)  Steps\n");
         s.push_str(&format!(
             "{:8.2} {:8.1} {:8.1} {:8.2} {:9.1} {:6.1}\n",

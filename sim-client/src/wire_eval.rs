@@ -167,6 +167,7 @@ pub fn run_split_remote(
         policy_seed: Some(run.policy_seed),
         imagination_metrics: Some(settings.imagination),
         instructions: Some(run.instructions.to_string()),
+        expert_start: settings.config.expert_start,
     };
     let info = RunInfo {
         split: run.split,

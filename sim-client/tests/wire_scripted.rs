@@ -321,6 +321,7 @@ async fn a_server_resume_refuses_other_settings_and_episodes_without_a_summary()
     let (before, summary) = (std::fs::read_to_string(out.join("episodes.jsonl")).unwrap(), std::fs::read_to_string(out.join("summary.json")).unwrap());
     assert!(summary.contains("\"policy_seed\": 0") && summary.contains("\"max_steps\": 100"), "{summary}");
     assert!(summary.contains("\"imagination_metrics\": false") && summary.contains("\"instructions\": \"templates\""), "{summary}");
+    assert!(!summary.contains("expert_start"), "the benchmark's own start is not written: {summary}");
     let refused = |result: Result<(ModelInfo, String), WireError>| -> String {
         let e = result.unwrap_err().to_string();
         assert_eq!(std::fs::read_to_string(out.join("episodes.jsonl")).unwrap(), before, "{e}");
@@ -331,6 +332,9 @@ async fn a_server_resume_refuses_other_settings_and_episodes_without_a_summary()
     let capped = WireSettings { config: EvalConfig { max_steps: 50, ..EvalConfig::default() }, consensus: 3, ..settings(1, None) };
     let e = refused(evaluate_run(&url, capped, episodes(4), &out, false, true, 0).await);
     assert!(e.contains("--consensus 1 (this run: 3), --max-steps 100 (this run: 50)"), "{e}");
+    let oracle = WireSettings { config: EvalConfig { expert_start: true, ..EvalConfig::default() }, ..settings(1, None) };
+    let e = refused(evaluate_run(&url, oracle, episodes(4), &out, false, true, 0).await);
+    assert!(e.contains("--expert-start false (this run: true)"), "{e}");
     let e = refused(evaluate(&url, settings(1, None), episodes(4), &out, false).await);
     assert!(e.contains("already holds episodes: pass --resume"), "{e}");
     let (_, resumed) = evaluate_run(&url, settings(2, None), episodes(4), &out, false, true, 0).await.unwrap();
