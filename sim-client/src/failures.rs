@@ -82,10 +82,6 @@ impl Departure {
     }
 }
 
-fn is_forward(a: Primitive) -> bool {
-    matches!(a, Primitive::Forward3m | Primitive::Forward6m | Primitive::Forward9m)
-}
-
 fn is_turn(a: Primitive) -> bool {
     matches!(a, Primitive::TurnLeft30 | Primitive::TurnRight30)
 }
@@ -100,9 +96,12 @@ fn wrap(a: f64) -> f64 {
 /// the record has no yaws (files written before 19 Dec) or the policy never
 /// flew forward.
 pub fn start_heading_error(record: &EpisodeRecord, episode: &Episode) -> Option<i32> {
-    let poses = episode.expert_poses();
-    let k = episode.expert_actions.iter().position(|&a| is_forward(a))?;
-    let expert_yaw = poses[k].yaw;
+    // The expert's first forward move follows its start turn (none: it never flies forward).
+    let k = episode.start_turn().len();
+    if k == episode.expert_actions.len() {
+        return None;
+    }
+    let expert_yaw = episode.expert_poses()[k].yaw;
     if record.yaws.len() != record.positions.len() {
         return None;
     }
@@ -145,7 +144,7 @@ pub fn departure(record: &EpisodeRecord, episode: &Episode) -> Departure {
     // The expert turn nearest the departure, if it is near enough to be the
     // one missed (turning in place, the expert's turns of one junction share
     // a position; the first of equals is kept, so ties go to the earlier).
-    let first_forward = actions.iter().position(|&a| is_forward(a)).unwrap_or(actions.len());
+    let first_forward = episode.start_turn().len();
     let nearest_turn = (0..poses.len())
         .filter(|&k| is_turn(actions[k]))
         .map(|k| (k, ground(poses[k].position, last)))
@@ -285,7 +284,9 @@ mod tests {
     }
 
     fn first_forward(e: &Episode) -> usize {
-        e.expert_actions.iter().position(|&a| is_forward(a)).unwrap()
+        let k = e.start_turn().len();
+        assert!(k < e.expert_actions.len(), "{} never flies forward", e.id);
+        k
     }
 
     #[test]
