@@ -245,6 +245,14 @@ struct DatagenArgs {
     /// Frame size in pixels (square).
     #[arg(long, default_value_t = 224)]
     size: u32,
+    /// Train split only: plan the demonstrations again with this planning
+    /// cost per metre flown off the start street's axes (1 = the benchmark's
+    /// shortest-route expert, which cuts corners diagonally; 2 turns onto the
+    /// street before flying). The episodes and instructions are unchanged;
+    /// episodes the expert can no longer plan are left out. See
+    /// `ExpertParams::off_axis_cost`.
+    #[arg(long, default_value_t = 1.0)]
+    off_axis_cost: f64,
     #[command(flatten)]
     llm: LlmArgs,
 }
@@ -690,8 +698,26 @@ fn evaluate_remote(
 }
 
 fn datagen(args: DatagenArgs) -> Result<()> {
+    crate::replan::check_off_axis_cost(args.off_axis_cost, args.split).map_err(anyhow::Error::msg)?;
     let bench = load_benchmark()?;
     let mut episodes = split_episodes(&bench, args.split, args.seed, args.episodes)?;
+    if args.off_axis_cost != 1.0 {
+        let t = Instant::now();
+        let params = ExpertParams { off_axis_cost: args.off_axis_cost, ..bench.expert };
+        let (replanned, unplanned) = crate::replan::replan_demonstrations(&bench, &episodes, &params);
+        for u in &unplanned {
+            eprintln!("left out {}: {}", u.id, u.reason);
+        }
+        println!(
+            "replanned {} of {} demonstrations with off-axis cost {} in {:.1} s ({} left out)",
+            replanned.len(),
+            episodes.len(),
+            args.off_axis_cost,
+            t.elapsed().as_secs_f64(),
+            unplanned.len()
+        );
+        episodes = replanned;
+    }
     apply_llm(&mut episodes, &args.llm)?;
     let camera = CameraParams { width: args.size, height: args.size, ..CameraParams::default() };
     let bar = ProgressBar::new(episodes.len() as u64);

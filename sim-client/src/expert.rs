@@ -48,6 +48,22 @@ pub struct ExpertParams {
     /// search happily crabs 100 m along a street with the camera on a wall.
     /// The reported length stays the true metres flown.
     pub sideways_cost: f64,
+    /// Planning cost per metre flown at a heading off the start street's
+    /// axes (not a multiple of 90 degrees from the start yaw, which looks
+    /// down a street; the city's streets run roughly north-south and
+    /// east-west). 1, the benchmark's expert: the shortest route, which cuts
+    /// corners diagonally (about 30 % of the forward moves of the train split
+    /// are flown 30 or 60 degrees off the street, and its start turns are 60
+    /// degrees for a left turn and 150 for a U-turn), so where it turns
+    /// depends on metres the 64 x 64 view can hardly show. Above 1: a
+    /// demonstration that turns onto the street's axis before it flies, for
+    /// training data only (`sim-client datagen --off-axis-cost`); the test
+    /// splits' L of SPL always comes from 1. Must be at least 1 (the
+    /// heuristic stays a lower bound). The reported length stays the true
+    /// metres flown. Absent from serialised settings when 1, so the split
+    /// caches' fingerprints are unchanged.
+    #[serde(default = "one", skip_serializing_if = "is_one")]
+    pub off_axis_cost: f64,
     /// Give up after this many expansions (the episode is then discarded).
     pub max_expansions: usize,
     /// Whether Up/Down are edges. Episodes keep start and goal at one altitude;
@@ -70,6 +86,7 @@ impl Default for ExpertParams {
             cell: 1.0,
             tie_break: 0.1,
             sideways_cost: 1.5,
+            off_axis_cost: 1.0,
             max_expansions: 400_000,
             allow_vertical: false,
             heuristic_weight: 1.2,
@@ -77,6 +94,21 @@ impl Default for ExpertParams {
             max_altitude: 60.0,
         }
     }
+}
+
+/// Whether a lattice heading is off the start street's axes: not a
+/// multiple of 90 degrees from the start yaw (lattice headings are the start
+/// yaw plus k x 30 degrees). What [`ExpertParams::off_axis_cost`] charges.
+pub fn off_axis(start_yaw: f64, yaw: f64) -> bool {
+    ((yaw - start_yaw) / (std::f64::consts::PI / 6.0)).round().rem_euclid(3.0) != 0.0
+}
+
+fn one() -> f64 {
+    1.0
+}
+
+fn is_one(v: &f64) -> bool {
+    *v == 1.0
 }
 
 /// A demonstration.
@@ -290,10 +322,11 @@ pub fn plan(
                 }
             };
             let step_len = dist3(pose.position, next.position);
-            let factor = match a {
+            let sideways = match a {
                 Primitive::Left3m | Primitive::Right3m | Primitive::Up3m | Primitive::Down3m => params.sideways_cost,
                 _ => 1.0,
             };
+            let factor = if off_axis(start.yaw, pose.yaw) { sideways * params.off_axis_cost } else { sideways };
             let ng = g + factor * step_len + params.tie_break;
             let kk = key(&next);
             if best.get(&kk).is_some_and(|&b| b <= ng) {
@@ -343,6 +376,12 @@ mod tests {
         ])
     }
 
+    /// The geodesic field of `goal` in the L-shaped canyon at 10 m.
+    fn l_canyon_field(world: &Boxes, goal: [f64; 3]) -> DistanceField {
+        let free = flight_free_space(world, [-20.0, -30.0], [120.0, 100.0], 10.0, 1.0, 2.0);
+        DistanceField::to_goal(&free, [goal[0], goal[1]])
+    }
+
     fn replay(kin: &Kinematics<'_>, start: Pose, actions: &[Primitive]) -> Vec<[f64; 3]> {
         let mut pose = start;
         let mut ps = vec![pose.position];
@@ -365,8 +404,7 @@ mod tests {
         let kin = Kinematics::new(&world, 1.0);
         let start = Pose::new([0.0, 0.0, 10.0], 0.0);
         let goal = [60.0, 80.0, 10.0];
-        let free = flight_free_space(&world, [-20.0, -30.0], [120.0, 100.0], 10.0, 1.0, 2.0);
-        let field = DistanceField::to_goal(&free, [goal[0], goal[1]]);
+        let field = l_canyon_field(&world, goal);
         // Plain A* (weight 1) for the optimality claims below.
         let exact = ExpertParams { heuristic_weight: 1.0, ..ExpertParams::default() };
         let plan = plan(&kin, start, goal, Some(&field), &exact).unwrap();
@@ -385,6 +423,48 @@ mod tests {
         assert_eq!(left - right, 3);
         // Long straight stretches use the 9 m step.
         assert!(plan.actions.iter().filter(|a| **a == Primitive::Forward9m).count() >= 10);
+    }
+
+    /// Metres of a plan flown at a heading off the start's axes.
+    fn off_axis_metres(kin: &Kinematics<'_>, start: Pose, actions: &[Primitive]) -> f64 {
+        let mut pose = start;
+        let mut metres = 0.0;
+        for &a in actions {
+            if let StepOutcome::Moved(p) = kin.step(pose, a) {
+                if off_axis(start.yaw, pose.yaw) {
+                    metres += dist3(pose.position, p.position);
+                }
+                pose = p;
+            }
+        }
+        metres
+    }
+
+    #[test]
+    fn an_off_axis_cost_turns_onto_the_street_before_flying() {
+        let world = l_canyon();
+        let kin = Kinematics::new(&world, 1.0);
+        let start = Pose::new([0.0, 0.0, 10.0], 0.0);
+        let goal = [60.0, 80.0, 10.0];
+        let field = l_canyon_field(&world, goal);
+        let shortest = plan(&kin, start, goal, Some(&field), &ExpertParams::default()).unwrap();
+        let aligned_params = ExpertParams { off_axis_cost: 3.0, ..ExpertParams::default() };
+        let aligned = plan(&kin, start, goal, Some(&field), &aligned_params).unwrap();
+        // The shortest route cuts the corner diagonally; the aligned one
+        // flies (almost) only along the two streets and is a little longer.
+        let (cut, straight) = (off_axis_metres(&kin, start, &shortest.actions), off_axis_metres(&kin, start, &aligned.actions));
+        assert!(cut >= 9.0, "the shortest route flies {cut} m off the axes");
+        assert!(straight < cut / 3.0, "aligned: {straight} m off the axes, shortest: {cut} m");
+        assert!(aligned.length >= shortest.length - 1e-9, "{} < {}", aligned.length, shortest.length);
+        let ps = replay(&kin, start, &aligned.actions);
+        assert!(dist3(*ps.last().unwrap(), goal) <= 3.0);
+        assert!((path_length(&ps) - aligned.length).abs() < 1e-9, "the length is the true metres flown");
+        // The benchmark's setting is not serialised, so split caches keep their fingerprints.
+        let json = serde_json::to_value(ExpertParams::default()).unwrap();
+        assert!(json.get("off_axis_cost").is_none(), "{json}");
+        let back: ExpertParams = serde_json::from_value(json).unwrap();
+        assert_eq!(back, ExpertParams::default());
+        assert_eq!(serde_json::to_value(aligned_params).unwrap()["off_axis_cost"], 3.0);
     }
 
     #[test]

@@ -17,6 +17,7 @@
 //! - [`voting`]: the paper's temporal action voting (action cache m, decay alpha).
 //! - [`consensus`]: sampling consensus (N sampled chunks per step, the most frequent first action).
 //! - [`takeover`]: takeover episodes (the policy flies, the A* expert takes over) for DAgger-style training data.
+//! - [`replan`]: demonstrations planned again with other expert settings (street-aligned training data).
 //! - [`perturb`]: perturbed demonstrations (random moves injected into the expert's flight, then its recovery), DART-style training data.
 //! - [`imagination`]: PSNR / SSIM of imagined future frames against rendered ones.
 //! - [`report`], [`frames_out`]: the report folder of a run (maps, chart, report.md); `--save-frames` sheets.
@@ -56,3 +57,4 @@ pub mod perturb;
 pub mod uncertainty;
 pub mod compare;
 pub mod failures;
+pub mod replan;

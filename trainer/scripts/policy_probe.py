@@ -43,15 +43,21 @@ def words(text):
     return re.findall(r"[a-z]+", text.lower())
 
 
+def bag_of_words(text, vocab):
+    """1 for every vocabulary word the text has."""
+    bow = np.zeros(len(vocab), np.float32)
+    for w in words(text):
+        if w in vocab:
+            bow[vocab[w]] = 1
+    return bow
+
+
 def features(eps, lat, vocab, chunk=4):
     """Per step: [3 history latents, bag of words], the next `chunk` actions (Stop-padded)."""
     X, Y, off = [], [], 0
     for e in eps:
         n = len(e["action"])
-        bow = np.zeros(len(vocab), np.float32)
-        for w in words(e["gpt_instruction"]):
-            if w in vocab:
-                bow[vocab[w]] = 1
+        bow = bag_of_words(e["gpt_instruction"], vocab)
         for t in range(n):
             X.append(np.concatenate([lat[off + max(t - k, 0)] for k in (2, 1, 0)] + [bow]))
             Y.append([e["action"][t + i] if t + i < n else 0 for i in range(chunk)])
