@@ -4,10 +4,14 @@
 //! the A* demonstration is planned again with other [`ExpertParams`], e.g.
 //! an `off_axis_cost` above 1 that turns onto the street before flying
 //! instead of cutting corners (`sim-client datagen --off-axis-cost`). The
-//! instruction was drawn from the street-graph route, not from the
-//! demonstration, so it still describes the flight; `expert_length` becomes
-//! the new demonstration's metres. The test splits are never replanned:
-//! their demonstrations are the L of SPL.
+//! instruction, written from the benchmark expert's demonstration, is kept:
+//! to the same goal the replanned flight mostly takes the same streets and
+//! turns at the same junctions, only whole turns instead of cut corners (on
+//! the first 1,200 train episodes with cost 2 the two flights are at most
+//! 11.9 m apart in the median episode, but more than 30 m somewhere in
+//! 6.8 % of them, where it may have taken another street than the words
+//! say). `expert_length` becomes the new demonstration's metres. The test
+//! splits are never replanned: their demonstrations are the L of SPL.
 
 use rayon::prelude::*;
 
