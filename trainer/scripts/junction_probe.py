@@ -44,7 +44,7 @@ import numpy as np
 import torch
 
 from policy_probe import bag_of_words, words
-from view_probe import FORWARD, TURNS, load
+from view_probe import FORWARD, TURNS, fit, load
 
 
 def odometry(e, t):
@@ -162,19 +162,15 @@ def run(inputs, seed, a, raw, vocab, token_ids, max_tokens):
     def sub(s, rows):
         return {k: v[rows] for k, v in sets[s].items()}
 
-    torch.manual_seed(seed)
-    net = Probe(spec, c, len(vocab), len(token_ids) + 2)
-    opt = torch.optim.AdamW(net.parameters(), lr=1e-3, weight_decay=0.01)
-    acts_tr = torch.tensor(sets["train"]["act"])
-    best, t0 = None, time.time()
-    for epoch in range(1, a.epochs + 1):
-        perm = tr[torch.randperm(len(tr)).numpy()]
-        for i in range(0, len(perm), a.batch):
-            rows = perm[i : i + a.batch]
-            loss = torch.nn.functional.cross_entropy(net(*batch("train", rows)), acts_tr[rows])
-            opt.zero_grad(); loss.backward(); opt.step()
+    def evaluate():
         row = {"held-out": accuracies(predict("train", ho), sub("train", ho))}
         row.update({s: accuracies(predict(s, np.arange(len(sets[s]["act"]))), sets[s]) for s in ("easy", "hard")})
+        return row
+
+    torch.manual_seed(seed)
+    net = Probe(spec, c, len(vocab), len(token_ids) + 2)
+    best, t0 = None, time.time()
+    for epoch, row in fit(net, batch, sets["train"]["act"], tr, a.epochs, a.batch, evaluate):
         print(f"{inputs} seed {seed} epoch {epoch} ({time.time() - t0:.0f} s): " + ", ".join(
             f"{s} " + " / ".join(f"{x:.3f}" for x in r[:4]) for s, r in row.items()), flush=True)
         if best is None or row["held-out"][0] > best[1]["held-out"][0]:

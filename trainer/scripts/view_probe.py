@@ -109,6 +109,20 @@ class Probe(torch.nn.Module):
         return self.head(torch.cat([self.trunk(frames), bow], 1))
 
 
+def fit(net, batch, acts, rows, epochs, batch_size, evaluate):
+    """AdamW (lr 1e-3, weight decay 0.01) on the cross-entropy of the expert's action over the train
+    `rows`, shuffled each epoch by torch's generator; yields (epoch, evaluate()) after every epoch."""
+    opt = torch.optim.AdamW(net.parameters(), lr=1e-3, weight_decay=0.01)
+    acts = torch.tensor(acts)
+    for epoch in range(1, epochs + 1):
+        perm = rows[torch.randperm(len(rows)).numpy()]
+        for i in range(0, len(perm), batch_size):
+            r = perm[i : i + batch_size]
+            loss = torch.nn.functional.cross_entropy(net(*batch("train", r)), acts[r])
+            opt.zero_grad(); loss.backward(); opt.step()
+        yield epoch, evaluate()
+
+
 def accuracies(pred, acts, start):
     turn = np.isin(acts, TURNS)
     right = pred == acts
@@ -146,19 +160,15 @@ def run_view(view, a, raw, vocab):
         net.train()
         return np.concatenate(out)
 
-    torch.manual_seed(0)
-    net = Probe(c, size, len(vocab))
-    opt = torch.optim.AdamW(net.parameters(), lr=1e-3, weight_decay=0.01)
-    acts_tr = torch.tensor(sets["train"][2])
-    best, t0 = None, time.time()
-    for epoch in range(1, a.epochs + 1):
-        perm = tr[torch.randperm(len(tr)).numpy()]
-        for i in range(0, len(perm), a.batch):
-            rows = perm[i : i + a.batch]
-            loss = torch.nn.functional.cross_entropy(net(*batch("train", rows)), acts_tr[rows])
-            opt.zero_grad(); loss.backward(); opt.step()
+    def evaluate():
         row = {"held-out": accuracies(predict("train", ho), sets["train"][2][ho], sets["train"][3][ho])}
         row.update({s: accuracies(predict(s, np.arange(len(sets[s][2]))), sets[s][2], sets[s][3]) for s in ("easy", "hard")})
+        return row
+
+    torch.manual_seed(0)
+    net = Probe(c, size, len(vocab))
+    best, t0 = None, time.time()
+    for epoch, row in fit(net, batch, sets["train"][2], tr, a.epochs, a.batch, evaluate):
         print(f"{view} epoch {epoch} ({time.time() - t0:.0f} s): " + ", ".join(
             f"{s} first {r[0]:.3f} turns {r[1]:.3f} start {r[2]:.3f}" for s, r in row.items()), flush=True)
         if best is None or row["held-out"][0] > best[1]["held-out"][0]:
