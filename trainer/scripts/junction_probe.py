@@ -44,7 +44,7 @@ import numpy as np
 import torch
 
 from policy_probe import bag_of_words, words
-from view_probe import FORWARD, TURNS, fit, load
+from view_probe import FORWARD, TURNS, fit, holdout, load, normalised, predict
 
 
 def odometry(e, t):
@@ -140,31 +140,21 @@ def run(inputs, seed, a, raw, vocab, token_ids, max_tokens):
         spec.add("frames")
     c = raw["train"][1].shape[1] // 64
     frames = {s: raw[s][1].reshape(len(raw[s][1]), c, 8, 8).astype(np.float32) for s in raw}
-    mu, sd = frames["train"].mean((0, 2, 3), keepdims=True), frames["train"].std((0, 2, 3), keepdims=True) + 1e-3
-    frames = {s: torch.tensor((f - mu) / sd) for s, f in frames.items()}
+    frames = normalised(frames)
     sets = {s: samples(raw[s][0], vocab, token_ids, max_tokens) for s in raw}
-    n_hold = max(1, len(raw["train"][0]) // 20)
-    hold_from = sum(len(e["action"]) for e in raw["train"][0][:-n_hold])
-    tr, ho = np.arange(hold_from), np.arange(hold_from, len(sets["train"]["act"]))
+    tr, ho = holdout(raw["train"][0], len(sets["train"]["act"]))
 
     def batch(s, rows):
         d = sets[s]
         f = frames[s][torch.tensor(d["idx"][rows].reshape(-1))].reshape(len(rows), 3 * c, 8, 8)
         return f, torch.tensor(d["bow"][rows]), torch.tensor(d["tok"][rows]), torch.tensor(d["odo"][rows])
 
-    def predict(s, rows):
-        net.eval()
-        with torch.no_grad():
-            out = [net(*batch(s, rows[i : i + 512])).argmax(1).numpy() for i in range(0, len(rows), 512)]
-        net.train()
-        return np.concatenate(out)
-
     def sub(s, rows):
         return {k: v[rows] for k, v in sets[s].items()}
 
     def evaluate():
-        row = {"held-out": accuracies(predict("train", ho), sub("train", ho))}
-        row.update({s: accuracies(predict(s, np.arange(len(sets[s]["act"]))), sets[s]) for s in ("easy", "hard")})
+        row = {"held-out": accuracies(predict(net, batch, "train", ho), sub("train", ho))}
+        row.update({s: accuracies(predict(net, batch, s, np.arange(len(sets[s]["act"]))), sets[s]) for s in ("easy", "hard")})
         return row
 
     torch.manual_seed(seed)

@@ -109,6 +109,29 @@ class Probe(torch.nn.Module):
         return self.head(torch.cat([self.trunk(frames), bow], 1))
 
 
+def normalised(frames):
+    """Every split's frames as tensors, scaled per channel by the train split's mean and spread."""
+    mu = frames["train"].mean((0, 2, 3), keepdims=True)
+    sd = frames["train"].std((0, 2, 3), keepdims=True) + 1e-3
+    return {s: torch.tensor((f - mu) / sd) for s, f in frames.items()}
+
+
+def holdout(train_eps, n_steps):
+    """Train and held-out step rows: the last 5 % of the train episodes choose the epoch."""
+    n_hold = max(1, len(train_eps) // 20)
+    hold_from = sum(len(e["action"]) for e in train_eps[:-n_hold])
+    return np.arange(hold_from), np.arange(hold_from, n_steps)
+
+
+def predict(net, batch, s, rows):
+    """The classifier's argmax action on split s's rows, in batches of 512, in eval mode."""
+    net.eval()
+    with torch.no_grad():
+        out = [net(*batch(s, rows[i : i + 512])).argmax(1).numpy() for i in range(0, len(rows), 512)]
+    net.train()
+    return np.concatenate(out)
+
+
 def fit(net, batch, acts, rows, epochs, batch_size, evaluate):
     """AdamW (lr 1e-3, weight decay 0.01) on the cross-entropy of the expert's action over the train
     `rows`, shuffled each epoch by torch's generator; yields (epoch, evaluate()) after every epoch."""
@@ -138,31 +161,18 @@ def run_view(view, a, raw, vocab):
         size = int(view.split("-")[1])
         frames = {s: pixels(raw[s][2], raw[s][0], size, a.cache).astype(np.float32) / 255.0 for s in raw}
         c = 3
-    mu = frames["train"].mean((0, 2, 3), keepdims=True)
-    sd = frames["train"].std((0, 2, 3), keepdims=True) + 1e-3
-    frames = {s: torch.tensor((f - mu) / sd) for s, f in frames.items()}
+    frames = normalised(frames)
     sets = {s: samples(raw[s][0], vocab) for s in raw}
-    # Hold out the last 5 % of the train episodes to choose the epoch.
-    n_hold = max(1, len(raw["train"][0]) // 20)
-    hold_from = sum(len(e["action"]) for e in raw["train"][0][:-n_hold])
-    tr = np.arange(hold_from)
-    ho = np.arange(hold_from, len(sets["train"][2]))
+    tr, ho = holdout(raw["train"][0], len(sets["train"][2]))
 
     def batch(s, rows):
         idx, bow, _, _ = sets[s]
         f = frames[s][torch.tensor(idx[rows].reshape(-1))].reshape(len(rows), 3 * c, size, size)
         return f, torch.tensor(bow[rows])
 
-    def predict(s, rows):
-        net.eval()
-        with torch.no_grad():
-            out = [net(*batch(s, rows[i : i + 512])).argmax(1).numpy() for i in range(0, len(rows), 512)]
-        net.train()
-        return np.concatenate(out)
-
     def evaluate():
-        row = {"held-out": accuracies(predict("train", ho), sets["train"][2][ho], sets["train"][3][ho])}
-        row.update({s: accuracies(predict(s, np.arange(len(sets[s][2]))), sets[s][2], sets[s][3]) for s in ("easy", "hard")})
+        row = {"held-out": accuracies(predict(net, batch, "train", ho), sets["train"][2][ho], sets["train"][3][ho])}
+        row.update({s: accuracies(predict(net, batch, s, np.arange(len(sets[s][2]))), sets[s][2], sets[s][3]) for s in ("easy", "hard")})
         return row
 
     torch.manual_seed(0)
