@@ -42,14 +42,14 @@ def wrap(d):
 
 
 def distance_to_path(p, path):
-    """Distance from point p (x, y) to the polyline path [n, 2], and the nearest vertex index."""
+    """Distance from point p (x, y) to the polyline path [n >= 2, 2], and the nearest vertex index."""
     a, b = path[:-1], path[1:]
     ab = b - a
     t = np.clip(((p - a) * ab).sum(1) / np.maximum((ab * ab).sum(1), 1e-9), 0, 1)
     d = np.linalg.norm(a + t[:, None] * ab - p, axis=1)
     i = int(d.argmin())
     nearest = i if t[i] < 0.5 else i + 1
-    return float(d.min()) if len(d) else float(np.linalg.norm(path[0] - p)), nearest
+    return float(d[i]), nearest
 
 
 def turn_ahead(pos, yaw, i, ahead):
