@@ -14,7 +14,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::camera::MapCamera;
 use crate::episodes::{sample_candidate, Episode, Split};
-use crate::expert::{plan as expert_plan, DistanceField, ExpertParams};
+use crate::expert::ExpertParams;
 use crate::eval::{run_split, Camera, EvalConfig, EvalRun, DEFAULT_MAX_STEPS};
 use crate::llm::LlmClient;
 use crate::metrics::DEFAULT_SUCCESS_RADIUS;
@@ -882,9 +882,8 @@ fn bench(args: BenchArgs) -> Result<()> {
         if let Some((episode, plan)) = sample_candidate(ctx, Split::Easy, 7, i, inter.id, inter.node, &bench.sampling, &bench.expert) {
             total_ms.push(t.elapsed().as_secs_f64() * 1e3);
             if args.optimality_gap {
-                let field = DistanceField::to_goal(&ctx.free, [episode.goal[0], episode.goal[1]]);
                 let exact = ExpertParams { heuristic_weight: 1.0, ..bench.expert };
-                if let Ok(best) = expert_plan(&ctx.kinematics(), episode.start, episode.goal, Some(&field), &exact) {
+                if let Ok(best) = ctx.plan_demonstration(episode.start, episode.goal, &exact) {
                     gaps.push(plan.length / best.length - 1.0);
                 }
             }

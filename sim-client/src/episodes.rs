@@ -20,7 +20,7 @@ use serde::{Deserialize, Serialize};
 use worldfly_proto::action::Primitive;
 
 use crate::city::CityMap;
-use crate::expert::{flight_free_space, plan, DistanceField, ExpertParams, ExpertPlan};
+use crate::expert::{flight_free_space, plan, DistanceField, ExpertParams, ExpertPlan, PlanError};
 use crate::graph::{point_along, GraphParams, StreetGraph};
 use crate::instructions;
 use crate::pose::Pose;
@@ -166,6 +166,15 @@ impl MapContext {
     pub fn kinematics(&self) -> Kinematics<'_> {
         Kinematics::new(&self.index, DEFAULT_SAFETY_MARGIN)
     }
+
+    /// The expert's demonstration from `start` to `goal` on this map, with
+    /// the geodesic heuristic for that goal. For one route per goal; callers
+    /// that plan many routes to one goal (takeover, perturb) build the
+    /// `DistanceField` once and call `expert::plan` themselves.
+    pub fn plan_demonstration(&self, start: Pose, goal: [f64; 3], params: &ExpertParams) -> Result<ExpertPlan, PlanError> {
+        let field = DistanceField::to_goal(&self.free, [goal[0], goal[1]]);
+        plan(&self.kinematics(), start, goal, Some(&field), params)
+    }
 }
 
 /// A 64-bit mix (splitmix64): independent streams from (seed, split, index).
@@ -212,7 +221,6 @@ pub fn sample_candidate(
     let a = rng.random_range(0.0..std::f64::consts::TAU);
     let start_pos = [n.position[0] + r * a.cos(), n.position[1] + r * a.sin(), altitude];
     let start = Pose::new(start_pos, yaw);
-    let kin = ctx.kinematics();
     // Keep a little more than the margin at the start, so the first moves are free.
     if ctx.index.segment_collides(start_pos, start_pos, DEFAULT_SAFETY_MARGIN + 1.0) {
         return None;
@@ -248,8 +256,7 @@ pub fn sample_candidate(
         return None;
     }
 
-    let field = DistanceField::to_goal(&ctx.free, p);
-    let plan = plan(&kin, start, goal, Some(&field), expert).ok()?;
+    let plan = ctx.plan_demonstration(start, goal, expert).ok()?;
     let turns = plan.actions.iter().filter(|a| matches!(a, Primitive::TurnLeft30 | Primitive::TurnRight30)).count();
     if plan.length < sampling.min_route
         || plan.length > sampling.max_route

@@ -16,7 +16,7 @@
 use rayon::prelude::*;
 
 use crate::episodes::{Episode, Split};
-use crate::expert::{plan, DistanceField, ExpertParams, PlanError};
+use crate::expert::{ExpertParams, PlanError};
 use crate::splits::Benchmark;
 
 /// An episode the expert could not plan again (it is left out).
@@ -54,8 +54,7 @@ pub fn replan_demonstrations(bench: &Benchmark, episodes: &[Episode], params: &E
         .map(|e| {
             let unplanned = |reason: String| Unplanned { id: e.id.clone(), reason };
             let ctx = bench.context(&e.map).ok_or_else(|| unplanned(format!("no map named {:?}", e.map)))?;
-            let field = DistanceField::to_goal(&ctx.free, [e.goal[0], e.goal[1]]);
-            let demo = plan(&ctx.kinematics(), e.start, e.goal, Some(&field), params).map_err(|err: PlanError| unplanned(err.to_string()))?;
+            let demo = ctx.plan_demonstration(e.start, e.goal, params).map_err(|err: PlanError| unplanned(err.to_string()))?;
             Ok(Episode { expert_actions: demo.actions, expert_length: demo.length, ..e.clone() })
         })
         .collect();
