@@ -360,6 +360,25 @@ fn reconstruct(nodes: &[SearchNode], goal_node: usize, expansions: usize, t0: In
     }
 }
 
+/// Metres a plan flies at a heading off the start's axes, and in all,
+/// replayed from `start` (a test aid: the expert's and the replanning tests
+/// measure how well a demonstration keeps to the streets).
+#[cfg(test)]
+pub(crate) fn off_axis_metres(kin: &Kinematics<'_>, start: Pose, actions: &[Primitive]) -> (f64, f64) {
+    let (mut pose, mut off, mut all) = (start, 0.0, 0.0);
+    for &a in actions {
+        if let StepOutcome::Moved(p) = kin.step(pose, a) {
+            let d = dist3(pose.position, p.position);
+            all += d;
+            if off_axis(start.yaw, pose.yaw) {
+                off += d;
+            }
+            pose = p;
+        }
+    }
+    (off, all)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -425,21 +444,6 @@ mod tests {
         assert!(plan.actions.iter().filter(|a| **a == Primitive::Forward9m).count() >= 10);
     }
 
-    /// Metres of a plan flown at a heading off the start's axes.
-    fn off_axis_metres(kin: &Kinematics<'_>, start: Pose, actions: &[Primitive]) -> f64 {
-        let mut pose = start;
-        let mut metres = 0.0;
-        for &a in actions {
-            if let StepOutcome::Moved(p) = kin.step(pose, a) {
-                if off_axis(start.yaw, pose.yaw) {
-                    metres += dist3(pose.position, p.position);
-                }
-                pose = p;
-            }
-        }
-        metres
-    }
-
     #[test]
     fn an_off_axis_cost_turns_onto_the_street_before_flying() {
         let world = l_canyon();
@@ -452,7 +456,7 @@ mod tests {
         let aligned = plan(&kin, start, goal, Some(&field), &aligned_params).unwrap();
         // The shortest route cuts the corner diagonally; the aligned one
         // flies (almost) only along the two streets and is a little longer.
-        let (cut, straight) = (off_axis_metres(&kin, start, &shortest.actions), off_axis_metres(&kin, start, &aligned.actions));
+        let (cut, straight) = (off_axis_metres(&kin, start, &shortest.actions).0, off_axis_metres(&kin, start, &aligned.actions).0);
         assert!(cut >= 9.0, "the shortest route flies {cut} m off the axes");
         assert!(straight < cut / 3.0, "aligned: {straight} m off the axes, shortest: {cut} m");
         assert!(aligned.length >= shortest.length - 1e-9, "{} < {}", aligned.length, shortest.length);

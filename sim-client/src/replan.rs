@@ -71,26 +71,11 @@ pub fn replan_demonstrations(bench: &Benchmark, episodes: &[Episode], params: &E
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::uav::StepOutcome;
     use worldfly_proto::action::Primitive;
 
-    /// Forward metres flown at a heading off the start's axes, and in all.
-    fn forward_metres(bench: &Benchmark, e: &Episode) -> (f64, f64) {
-        let kin = bench.context(&e.map).unwrap().kinematics();
-        let (mut pose, mut off, mut all) = (e.start, 0.0, 0.0);
-        for &a in &e.expert_actions {
-            if let StepOutcome::Moved(p) = kin.step(pose, a) {
-                if matches!(a, Primitive::Forward3m | Primitive::Forward6m | Primitive::Forward9m) {
-                    let d = ((p.position[0] - pose.position[0]).powi(2) + (p.position[1] - pose.position[1]).powi(2)).sqrt();
-                    all += d;
-                    if crate::expert::off_axis(e.start.yaw, pose.yaw) {
-                        off += d;
-                    }
-                }
-                pose = p;
-            }
-        }
-        (off, all)
+    /// Metres flown at a heading off the start's axes, and in all.
+    fn off_axis_metres(bench: &Benchmark, e: &Episode) -> (f64, f64) {
+        crate::expert::off_axis_metres(&bench.context(&e.map).unwrap().kinematics(), e.start, &e.expert_actions)
     }
 
     #[test]
@@ -122,8 +107,8 @@ mod tests {
             let e = eps.iter().find(|e| e.id == a.id).unwrap();
             assert_eq!((&a.start, &a.goal, &a.instruction), (&e.start, &e.goal, &e.instruction));
             assert_eq!(a.expert_actions.last(), Some(&Primitive::Stop));
-            off_before += forward_metres(&b, e).0;
-            let (off, all) = forward_metres(&b, a);
+            off_before += off_axis_metres(&b, e).0;
+            let (off, all) = off_axis_metres(&b, a);
             off_after += off;
             all_after += all;
         }
