@@ -87,6 +87,36 @@ impl Episode {
     pub fn action_at(&self, s: usize) -> Primitive {
         self.actions.get(s).copied().unwrap_or(Primitive::Stop)
     }
+
+    /// Whether step `t` is a decision onset: the expert starts a turn
+    /// (either way) or stops there, and did something else at `t - 1` (or
+    /// `t` is the first step, the start turn). The onsets are where the
+    /// policies fail (`trainer/scripts/junction_probe.py`,
+    /// `departures.py`: they fly on where the expert turns), and they are
+    /// rare: 4,168 turn onsets and 1,200 stops in the 37,923 steps of the
+    /// street-aligned train split (14 %; 21 % of the A* split's 34,243). Turns that go on (the second and
+    /// third 30-degree step) and changes of forward speed are not onsets.
+    pub fn is_onset(&self, t: usize) -> bool {
+        let a = self.action_at(t);
+        let decision = matches!(a, Primitive::TurnLeft30 | Primitive::TurnRight30 | Primitive::Stop);
+        decision && (t == 0 || self.action_at(t - 1) != a)
+    }
+}
+
+/// `samples` with every decision onset ([`Episode::is_onset`]) repeated
+/// `factor` times (`trainer --onset-oversample`; 1 returns `samples`
+/// unchanged). The [`BatchSampler`] shuffles the longer list, so an epoch
+/// sees each onset `factor` times and every other sample once: the
+/// training distribution tilts toward the steps where the expert decides,
+/// at the cost of seeing the straight flight less often per update.
+pub fn oversample_onsets(ds: &Dataset, samples: &[SampleRef], factor: u32) -> Vec<SampleRef> {
+    let mut out = Vec::with_capacity(samples.len());
+    for s in samples {
+        let onset = factor > 1 && ds.episodes.get(s.episode as usize).is_some_and(|ep| ep.is_onset(s.t as usize));
+        let copies = if onset { factor as usize } else { 1 };
+        out.extend(std::iter::repeat(*s).take(copies));
+    }
+    out
 }
 
 /// One training sample: step `t` of episode `episode`.
@@ -546,6 +576,33 @@ mod tests {
         assert_eq!(s3.history, vec![101, 102, 103]);
         assert_eq!(s3.future, vec![104, 105, 105, 105]);
         assert_eq!(s3.actions, vec![Up3m, Stop, Stop, Stop]);
+    }
+
+    #[test]
+    fn onsets_are_the_first_step_of_a_turn_or_a_stop() {
+        use Primitive::*;
+        let e = ep(9, &[TurnLeft30, TurnLeft30, Forward9m, Forward6m, TurnRight30, TurnRight30, TurnLeft30, Forward3m, Stop]);
+        let onsets: Vec<usize> = (0..9).filter(|&t| e.is_onset(t)).collect();
+        // The start turn, the right turn's first step, the reversal to the left, the stop;
+        // not the turns' later steps nor the change of forward speed.
+        assert_eq!(onsets, vec![0, 4, 6, 8]);
+        assert!(!ep(2, &[Forward9m, Forward9m]).is_onset(0), "a forward start is no onset");
+    }
+
+    #[test]
+    fn oversampling_repeats_onsets_only() {
+        use Primitive::*;
+        let ds = Dataset {
+            root: PathBuf::from("d"),
+            index_file: PathBuf::from("d/train.json"),
+            episodes: vec![ep(4, &[TurnRight30, TurnRight30, Forward9m, Stop])],
+            total_frames: 4,
+            fingerprint: String::new(),
+        };
+        let samples = ds.samples();
+        assert_eq!(oversample_onsets(&ds, &samples, 1), samples);
+        let t_of = |v: Vec<SampleRef>| v.into_iter().map(|s| s.t).collect::<Vec<_>>();
+        assert_eq!(t_of(oversample_onsets(&ds, &samples, 3)), vec![0, 0, 0, 1, 2, 3, 3, 3]);
     }
 
     #[test]

@@ -201,6 +201,13 @@ struct Args {
     /// setting is refused [default: off, the last iterate; not in the paper].
     #[arg(long, value_name = "D")]
     ema_decay: Option<f64>,
+    /// Repeat every training sample at a decision onset (the expert's first
+    /// step of a turn, or its stop) K times per epoch, so that the rare
+    /// steps where the expert decides weigh more: the policies fail by
+    /// flying on where the expert turns. 1 = every sample once. Recorded;
+    /// a resume with another K is refused [not in the paper].
+    #[arg(long, value_name = "K", default_value_t = 1)]
+    onset_oversample: u32,
     /// Testing aid: stop abruptly after this many updates (no checkpoint, no
     /// model directory), as a kill -9 would.
     #[arg(long, hide = true)]
@@ -256,6 +263,7 @@ fn main() -> anyhow::Result<()> {
         odometry_leg: a.odometry_leg,
         init_from: a.init_from,
         ema_decay: a.ema_decay,
+        onset_oversample: a.onset_oversample,
         halt_after_step: a.halt_after_step,
         progress: !a.no_progress,
     };

@@ -38,7 +38,7 @@ use crate::cache::{self, LatentStore};
 use crate::checkpoint;
 use worldfly_model::preprocess::rgb8_to_tensor;
 use crate::ema::{WeightAverage, EMA_WEIGHTS};
-use crate::data::{load_frame, rng_for, BatchSampler, DataCursor, Dataset, SampleRef, Stream};
+use crate::data::{load_frame, oversample_onsets, rng_for, BatchSampler, DataCursor, Dataset, SampleRef, Stream};
 use worldfly_proto::odometry_feature_count;
 use crate::error::{Result, TrainerError};
 use crate::existing::{self, OutState};
@@ -182,6 +182,12 @@ pub struct RunConfig {
     /// Training itself is unchanged. Recorded in every checkpoint.
     #[serde(default)]
     pub ema_decay: Option<f64>,
+    /// `--onset-oversample K`: each training sample at a decision onset
+    /// (the expert starts a turn or stops, `data::Episode::is_onset`)
+    /// appears K times per epoch (1: every sample once, as every run before
+    /// 25 Dec, evening; not in the paper). Recorded in every checkpoint.
+    #[serde(default = "default_onset_oversample")]
+    pub onset_oversample: u32,
     /// Test hook simulating `kill -9`: stop right after this many updates,
     /// with no checkpoint and no model directory.
     pub halt_after_step: Option<u64>,
@@ -255,10 +261,17 @@ pub struct TrainState {
     /// `ema.safetensors`.
     #[serde(default)]
     pub ema_decay: Option<f64>,
+    /// `--onset-oversample` of the run (checkpoints before 25 Dec, evening: 1).
+    #[serde(default = "default_onset_oversample")]
+    pub onset_oversample: u32,
 }
 
 fn default_lambda_action() -> f64 {
     1.0
+}
+
+fn default_onset_oversample() -> u32 {
+    1
 }
 
 /// What a finished (or halted) run reports.
@@ -573,6 +586,10 @@ pub fn run(rc: &RunConfig, device: &Device) -> Result<RunSummary> {
 
     // Held-out episodes (deterministic from the seed).
     let (train_samples, holdout_samples) = split_holdout(&train, rc.holdout_fraction, rc.seed);
+    let train_samples = oversample_onsets(&train.ds, &train_samples, rc.onset_oversample);
+    if rc.onset_oversample > 1 {
+        tracing::info!(factor = rc.onset_oversample, samples = train_samples.len(), "decision onsets oversampled");
+    }
 
     // (d) WorldFly training.
     let summary = train_policy(rc, &cfg, &tokenizer, &train, &train_samples, &vae_sha, init, device)?;
@@ -787,6 +804,8 @@ fn train_policy(
             }
             expect("variant", state.variant == rc.variant && state.preset == rc.preset, format!("--preset {} --variant {}", state.preset, state.variant))?;
             expect("data", state.dataset_fingerprint == train.ds.fingerprint, "another dataset (--data and every --extra-data, in order)".into())?;
+            // Before the data cursor, which another factor also changes.
+            expect("onset_oversample", state.onset_oversample == rc.onset_oversample, format!("--onset-oversample {}", state.onset_oversample))?;
             // Same data and batch size but another number of training samples: another holdout.
             expect("holdout_fraction", state.data_cursor == sampler.cursor(state.step), format!("another number of training samples (data cursor {:?}; --holdout-fraction decides how many episodes are held out)", state.data_cursor))?;
             expect("vae", state.vae_sha256 == vae_sha, format!("another VAE (sha256 {})", state.vae_sha256))?;
@@ -891,6 +910,7 @@ fn train_policy(
             init_from_sha256: init_sha.clone(),
             holdout_fraction: Some(rc.holdout_fraction),
             ema_decay: rc.ema_decay,
+            onset_oversample: rc.onset_oversample,
         };
         checkpoint::write(&ckpt_root, step, rc.keep_checkpoints, |d| {
             mckpt::save_varmaps(&d.join("model.safetensors"), &[&policy.varmap])?;

@@ -44,6 +44,12 @@ pub fn check(rc: &RunConfig) -> Result<()> {
     if let Some(d) = rc.ema_decay {
         crate::ema::validate_decay(d)?;
     }
+    if !(1..=100).contains(&rc.onset_oversample) {
+        return Err(TrainerError::config(
+            "onset_oversample",
+            format!("must be from 1 (every sample once) to 100 (each decision onset 100 times), got {}", rc.onset_oversample),
+        ));
+    }
     check_out_path(&rc.out, &rc.work_dir)
 }
 

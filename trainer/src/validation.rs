@@ -1,7 +1,9 @@
 //! The validation report of a finished run (`validation.json`, one entry per
 //! set): held-out flow loss with fixed noise, action accuracy of sampled
-//! plans, the first action per expert primitive, the invalid-decode rate, and
-//! PSNR / SSIM of decoded imagined frames against the true future frames.
+//! plans, the first action per expert primitive and at the expert's decision
+//! onsets (`data::Episode::is_onset`: the first step of a turn, the stop),
+//! the invalid-decode rate, and PSNR / SSIM of decoded imagined frames
+//! against the true future frames.
 //!
 //! Accuracy counts a sample as right when the decoded first primitive equals
 //! the expert's. An invalid vector executes Stop (the paper's rule), so it is
@@ -91,6 +93,7 @@ pub(crate) fn validate(
     let mut loss_sum = 0.0;
     let mut batches = 0usize;
     let (mut first_ok, mut chunk_ok, mut chunk_n, mut n) = (0usize, 0usize, 0usize, 0usize);
+    let (mut onset_ok, mut onset_n) = (0usize, 0usize);
     let mut tally = FirstActionTally::default();
     let (mut psnr_sum, mut ssim_sum, mut frames_n) = (0f64, 0f64, 0usize);
     let mut invalid = 0f64;
@@ -115,11 +118,14 @@ pub(crate) fn validate(
         let sample = euler_sample(&policy.denoiser, &hist, &text_ctx, world_noise, action_noise, rc.val_denoise_steps.max(1), cfg.action_prediction)?;
         let plans = decode_actions(&sample.actions, &cfg.action_normalizer)?;
         invalid += invalid_rate(&plans) * plans.len() as f64;
-        for (plan, truth) in plans.iter().zip(&batch.chunks) {
+        for ((plan, truth), s) in plans.iter().zip(&batch.chunks).zip(chunk) {
             n += 1;
+            let onset = p.ds.episodes.get(s.episode as usize).is_some_and(|ep| ep.is_onset(s.t as usize));
+            onset_n += usize::from(onset);
             if let (Some(a), Some(t)) = (plan.first(), truth.first()) {
                 if a.decoded.primitive == *t {
                     first_ok += 1;
+                    onset_ok += usize::from(onset);
                 }
                 tally.add(*t, a.decoded);
             }
@@ -152,6 +158,8 @@ pub(crate) fn validate(
         "flow_loss": if batches > 0 { serde_json::json!(loss_sum / batches as f64) } else { serde_json::Value::Null },
         "action_accuracy_first": ratio(first_ok, n),
         "action_accuracy_chunk": ratio(chunk_ok, chunk_n),
+        "onset_samples": onset_n,
+        "action_accuracy_onset": ratio(onset_ok, onset_n),
         "first_action_by_expert": tally.to_json(),
         "invalid_decode_rate": if n > 0 { serde_json::json!(invalid / n as f64) } else { serde_json::Value::Null },
         "imagined_psnr_db": if frames_n > 0 { serde_json::json!(psnr_sum / frames_n as f64) } else { serde_json::Value::Null },

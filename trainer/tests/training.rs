@@ -496,6 +496,28 @@ fn extra_data_is_cached_apart_trained_on_and_checked_on_resume() {
     refused_with_other_setting_then_finished(&rc, |o| o.extra_data.clear(), "--extra-data");
 }
 
+/// `--onset-oversample` changes the batches (more of the decision onsets),
+/// is recorded, checked on resume and refused out of range; validation
+/// reports the first-action accuracy at the onsets.
+#[test]
+fn onset_oversample_changes_the_batches_and_is_checked_on_resume() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let data = tmp.path().join("data");
+    common::make_dataset(&data, 3, 5);
+    refused_before_any_stage(tmp.path(), &data, |bad| bad.onset_oversample = 0, "onset_oversample");
+    let (off, on, rc) = first_update_with_and_without(tmp.path(), &data, |rc| rc.onset_oversample = 4);
+    assert_ne!(off.loss, on.loss, "oversampled onsets must change the batches");
+    refused_with_other_setting_then_finished(&rc, |o| o.onset_oversample = 1, "--onset-oversample 4");
+    let record: serde_json::Value = serde_json::from_slice(&std::fs::read(rc.out.join("trainer.json")).expect("read")).expect("json");
+    assert_eq!(record["run"]["onset_oversample"], 4, "{record}");
+    let validation: serde_json::Value = serde_json::from_slice(&std::fs::read(rc.out.join("validation.json")).expect("read")).expect("json");
+    let holdout = &validation["sets"]["train-holdout"];
+    let onsets = holdout["onset_samples"].as_u64().expect("onset_samples");
+    assert!(onsets >= 1, "every episode ends with a stop, an onset: {holdout}");
+    let acc = holdout["action_accuracy_onset"].as_f64().expect("onset accuracy");
+    assert!((0.0..=1.0).contains(&acc), "{holdout}");
+}
+
 #[test]
 fn action_only_variant_trains_from_the_same_command() {
     let tmp = tempfile::tempdir().expect("tempdir");

@@ -54,6 +54,7 @@ pub fn tiny_run(data: &Path, root: &Path, steps: u64) -> RunConfig {
         odometry_leg: false,
         init_from: None,
         ema_decay: None,
+        onset_oversample: 1,
         halt_after_step: None,
         progress: false,
     }
