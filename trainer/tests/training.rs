@@ -505,11 +505,23 @@ fn onset_oversample_changes_the_batches_and_is_checked_on_resume() {
     let data = tmp.path().join("data");
     common::make_dataset(&data, 3, 5);
     refused_before_any_stage(tmp.path(), &data, |bad| bad.onset_oversample = 0, "onset_oversample");
+    refused_before_any_stage(tmp.path(), &data, |bad| bad.onset_oversample = 101, "onset_oversample");
     let (off, on, rc) = first_update_with_and_without(tmp.path(), &data, |rc| rc.onset_oversample = 4);
     assert_ne!(off.loss, on.loss, "oversampled onsets must change the batches");
     refused_with_other_setting_then_finished(&rc, |o| o.onset_oversample = 1, "--onset-oversample 4");
     let record: serde_json::Value = serde_json::from_slice(&std::fs::read(rc.out.join("trainer.json")).expect("read")).expect("json");
     assert_eq!(record["run"]["onset_oversample"], 4, "{record}");
+    // Records and checkpoints written before the flag existed read as 1 (every sample once).
+    let mut old_run = record["run"].clone();
+    old_run.as_object_mut().expect("run object").remove("onset_oversample");
+    let old_run: RunConfig = serde_json::from_value(old_run).expect("a record without the field");
+    assert_eq!(old_run.onset_oversample, 1);
+    let (_, ckpt) = worldfly_trainer::checkpoint::latest(&rc.work_dir.join("checkpoints")).expect("list").expect("a checkpoint");
+    let mut old_state: serde_json::Value = serde_json::from_slice(&std::fs::read(ckpt.join("state.json")).expect("state")).expect("json");
+    assert_eq!(old_state["onset_oversample"], 4);
+    old_state.as_object_mut().expect("state object").remove("onset_oversample");
+    let old_state: pipeline::TrainState = serde_json::from_value(old_state).expect("a state without the field");
+    assert_eq!(old_state.onset_oversample, 1);
     let validation: serde_json::Value = serde_json::from_slice(&std::fs::read(rc.out.join("validation.json")).expect("read")).expect("json");
     let holdout = &validation["sets"]["train-holdout"];
     let onsets = holdout["onset_samples"].as_u64().expect("onset_samples");
