@@ -94,8 +94,9 @@ impl Episode {
     /// policies fail (`trainer/scripts/junction_probe.py`,
     /// `departures.py`: they fly on where the expert turns), and they are
     /// rare: 4,168 turn onsets and 1,200 stops in the 37,923 steps of the
-    /// street-aligned train split (14 %; 21 % of the A* split's 34,243). Turns that go on (the second and
-    /// third 30-degree step) and changes of forward speed are not onsets.
+    /// street-aligned train split (14 %; 21 % of the A* split's 34,243).
+    /// Turns that go on (the second and third 30-degree step) and changes
+    /// of forward speed are not onsets.
     pub fn is_onset(&self, t: usize) -> bool {
         let a = self.action_at(t);
         let decision = matches!(a, Primitive::TurnLeft30 | Primitive::TurnRight30 | Primitive::Stop);
@@ -112,7 +113,7 @@ impl Episode {
 pub fn oversample_onsets(ds: &Dataset, samples: &[SampleRef], factor: u32) -> Vec<SampleRef> {
     let mut out = Vec::with_capacity(samples.len());
     for s in samples {
-        let onset = factor > 1 && ds.episodes.get(s.episode as usize).is_some_and(|ep| ep.is_onset(s.t as usize));
+        let onset = factor > 1 && ds.is_onset(*s);
         let copies = if onset { factor as usize } else { 1 };
         out.extend(std::iter::repeat(*s).take(copies));
     }
@@ -378,6 +379,12 @@ impl Dataset {
             total_frames += episodes.last().map(|e| e.frames.len()).unwrap_or(0);
         }
         Ok(Self { root: root.to_path_buf(), index_file, episodes, total_frames, fingerprint: hex::encode(hasher.finalize()) })
+    }
+
+    /// Whether sample `s` is at a decision onset ([`Episode::is_onset`]);
+    /// false for a sample of no episode here.
+    pub fn is_onset(&self, s: SampleRef) -> bool {
+        self.episodes.get(s.episode as usize).is_some_and(|ep| ep.is_onset(s.t as usize))
     }
 
     /// Every sample: one per action step of every episode from its

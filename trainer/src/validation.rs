@@ -120,7 +120,7 @@ pub(crate) fn validate(
         invalid += invalid_rate(&plans) * plans.len() as f64;
         for ((plan, truth), s) in plans.iter().zip(&batch.chunks).zip(chunk) {
             n += 1;
-            let onset = p.ds.episodes.get(s.episode as usize).is_some_and(|ep| ep.is_onset(s.t as usize));
+            let onset = p.ds.is_onset(*s);
             onset_n += usize::from(onset);
             if let (Some(a), Some(t)) = (plan.first(), truth.first()) {
                 if a.decoded.primitive == *t {
