@@ -328,6 +328,13 @@ struct TakeoverArgs {
     /// Frame size in pixels (square).
     #[arg(long, default_value_t = 224)]
     size: u32,
+    /// The taking-over expert's planning cost per metre flown off the
+    /// episode's street axes (its start yaw's), as `datagen --off-axis-cost`:
+    /// 1 = the benchmark's shortest-route expert; 2 labels the forks with the
+    /// street-aligned expert of `datagen --off-axis-cost 2`, so that the
+    /// takeover labels agree with street-aligned training data.
+    #[arg(long, default_value_t = 1.0)]
+    off_axis_cost: f64,
     #[command(flatten)]
     server: ServerPolicyArgs,
 }
@@ -356,6 +363,13 @@ struct PerturbArgs {
     /// Frame size in pixels (square).
     #[arg(long, default_value_t = 224)]
     size: u32,
+    /// Perturb the street-aligned demonstrations of `datagen --off-axis-cost`
+    /// instead of the benchmark's: the demonstrations are planned again with
+    /// this cost per metre flown off the episode's street axes (episodes the
+    /// expert can no longer plan are left out, as in datagen), and the same
+    /// expert recovers from each perturbation. 1 = the benchmark's expert.
+    #[arg(long, default_value_t = 1.0)]
+    off_axis_cost: f64,
 }
 
 #[derive(Args, Debug)]
@@ -697,27 +711,35 @@ fn evaluate_remote(
     Ok(result?)
 }
 
+/// `episodes` with their demonstrations planned again by `expert` when it is
+/// not the benchmark's (an off-axis cost above 1: the street-aligned
+/// demonstrations of `datagen --off-axis-cost`), printing what was left out;
+/// unchanged otherwise.
+fn replanned_if_aligned(bench: &Benchmark, episodes: Vec<Episode>, expert: &ExpertParams) -> Vec<Episode> {
+    if expert.off_axis_cost == 1.0 {
+        return episodes;
+    }
+    let t = Instant::now();
+    let (replanned, unplanned) = crate::replan::replan_demonstrations(bench, &episodes, expert);
+    for u in &unplanned {
+        eprintln!("left out {}: {}", u.id, u.reason);
+    }
+    println!(
+        "replanned {} of {} demonstrations with off-axis cost {} in {:.1} s ({} left out)",
+        replanned.len(),
+        episodes.len(),
+        expert.off_axis_cost,
+        t.elapsed().as_secs_f64(),
+        unplanned.len()
+    );
+    replanned
+}
+
 fn datagen(args: DatagenArgs) -> Result<()> {
     crate::replan::check_off_axis_cost(args.off_axis_cost, args.split).map_err(anyhow::Error::msg)?;
     let bench = load_benchmark()?;
-    let mut episodes = split_episodes(&bench, args.split, args.seed, args.episodes)?;
-    if args.off_axis_cost != 1.0 {
-        let t = Instant::now();
-        let params = ExpertParams { off_axis_cost: args.off_axis_cost, ..bench.expert };
-        let (replanned, unplanned) = crate::replan::replan_demonstrations(&bench, &episodes, &params);
-        for u in &unplanned {
-            eprintln!("left out {}: {}", u.id, u.reason);
-        }
-        println!(
-            "replanned {} of {} demonstrations with off-axis cost {} in {:.1} s ({} left out)",
-            replanned.len(),
-            episodes.len(),
-            args.off_axis_cost,
-            t.elapsed().as_secs_f64(),
-            unplanned.len()
-        );
-        episodes = replanned;
-    }
+    let expert = ExpertParams { off_axis_cost: args.off_axis_cost, ..bench.expert };
+    let mut episodes = replanned_if_aligned(&bench, split_episodes(&bench, args.split, args.seed, args.episodes)?, &expert);
     apply_llm(&mut episodes, &args.llm)?;
     let camera = CameraParams { width: args.size, height: args.size, ..CameraParams::default() };
     let bar = ProgressBar::new(episodes.len() as u64);
@@ -746,8 +768,10 @@ fn perturb(args: PerturbArgs) -> Result<()> {
     use crate::perturb::{perturbed_episodes, PerturbParams, SkippedFork};
     use rayon::prelude::*;
     let params = PerturbParams { forks: args.forks, max_perturbation: args.max_perturbation }.check()?;
+    crate::replan::check_off_axis_cost(args.off_axis_cost, Split::Train).map_err(anyhow::Error::msg)?;
     let bench = load_benchmark()?;
-    let episodes = split_episodes(&bench, Split::Train, args.seed, args.episodes)?;
+    let expert = ExpertParams { off_axis_cost: args.off_axis_cost, ..bench.expert };
+    let episodes = replanned_if_aligned(&bench, split_episodes(&bench, Split::Train, args.seed, args.episodes)?, &expert);
     let seed = crate::episodes::stream_seed(args.seed, 0x7065_7274, args.perturb_seed); // "pert"
     let t = Instant::now();
     let bar = ProgressBar::new(episodes.len() as u64);
@@ -755,7 +779,7 @@ fn perturb(args: PerturbArgs) -> Result<()> {
         .par_iter()
         .map(|e| -> Result<_> {
             let ctx = bench.context(&e.map).with_context(|| format!("episode {}: no map named {:?}", e.id, e.map))?;
-            let r = perturbed_episodes(ctx, &bench.expert, e, params, seed);
+            let r = perturbed_episodes(ctx, &expert, e, params, seed);
             bar.inc(1);
             Ok(r)
         })
@@ -797,7 +821,9 @@ fn takeover(args: TakeoverArgs) -> Result<()> {
     if args.max_steps == 0 {
         bail!("--max-steps must be at least 1");
     }
+    crate::replan::check_off_axis_cost(args.off_axis_cost, Split::Train).map_err(anyhow::Error::msg)?;
     let bench = load_benchmark()?;
+    let expert = ExpertParams { off_axis_cost: args.off_axis_cost, ..bench.expert };
     let episodes = split_episodes(&bench, Split::Train, args.seed, args.episodes)?;
     let rollouts = args.out.join("rollouts");
     let bar = ProgressBar::new(episodes.len() as u64);
@@ -824,7 +850,7 @@ fn takeover(args: TakeoverArgs) -> Result<()> {
     let camera = CameraParams { width: args.size, height: args.size, ..CameraParams::default() };
     let t = Instant::now();
     let bar = ProgressBar::new(records.len() as u64);
-    let r = crate::takeover::export_takeovers(&bench, &episodes, &records, args.forks, fork_seed, &args.out, &camera, &|| bar.inc(1))?;
+    let r = crate::takeover::export_takeovers(&bench, &expert, &episodes, &records, args.forks, fork_seed, &args.out, &camera, &|| bar.inc(1))?;
     bar.finish_and_clear();
     println!(
         "wrote {} takeover episodes ({} frames, {} training samples) from {} rollouts to {} in {:.1} s (index {}); {} forks without an expert route skipped",

@@ -245,10 +245,28 @@ struct SearchNode {
 }
 
 /// Plan a demonstration from `start` to `goal`. `field` (optional) is the
-/// geodesic heuristic for this goal at the flight altitude.
+/// geodesic heuristic for this goal at the flight altitude. The street axes
+/// that [`ExpertParams::off_axis_cost`] charges against are the start yaw's.
 pub fn plan(
     kin: &Kinematics<'_>,
     start: Pose,
+    goal: [f64; 3],
+    field: Option<&DistanceField>,
+    params: &ExpertParams,
+) -> Result<ExpertPlan, PlanError> {
+    plan_on_axes(kin, start, start.yaw, goal, field, params)
+}
+
+/// [`plan`] with the street axes given: flight at a heading off `axis_yaw`
+/// plus multiples of 90 degrees costs [`ExpertParams::off_axis_cost`] per
+/// metre. For an expert that takes over mid-flight (takeover and perturbed
+/// episodes) from a pose whose yaw may itself be off the streets, the axes
+/// are the episode's start yaw, which looks down a street; with the
+/// benchmark's cost of 1 the axes change nothing.
+pub fn plan_on_axes(
+    kin: &Kinematics<'_>,
+    start: Pose,
+    axis_yaw: f64,
     goal: [f64; 3],
     field: Option<&DistanceField>,
     params: &ExpertParams,
@@ -326,7 +344,7 @@ pub fn plan(
                 Primitive::Left3m | Primitive::Right3m | Primitive::Up3m | Primitive::Down3m => params.sideways_cost,
                 _ => 1.0,
             };
-            let factor = if off_axis(start.yaw, pose.yaw) { sideways * params.off_axis_cost } else { sideways };
+            let factor = if off_axis(axis_yaw, pose.yaw) { sideways * params.off_axis_cost } else { sideways };
             let ng = g + factor * step_len + params.tie_break;
             let kk = key(&next);
             if best.get(&kk).is_some_and(|&b| b <= ng) {
@@ -365,12 +383,18 @@ fn reconstruct(nodes: &[SearchNode], goal_node: usize, expansions: usize, t0: In
 /// measure how well a demonstration keeps to the streets).
 #[cfg(test)]
 pub(crate) fn off_axis_metres(kin: &Kinematics<'_>, start: Pose, actions: &[Primitive]) -> (f64, f64) {
+    off_axis_metres_from(kin, start, start.yaw, actions)
+}
+
+/// [`off_axis_metres`] against the axes of `axis_yaw` (a test aid).
+#[cfg(test)]
+pub(crate) fn off_axis_metres_from(kin: &Kinematics<'_>, start: Pose, axis_yaw: f64, actions: &[Primitive]) -> (f64, f64) {
     let (mut pose, mut off, mut all) = (start, 0.0, 0.0);
     for &a in actions {
         if let StepOutcome::Moved(p) = kin.step(pose, a) {
             let d = dist3(pose.position, p.position);
             all += d;
-            if off_axis(start.yaw, pose.yaw) {
+            if off_axis(axis_yaw, pose.yaw) {
                 off += d;
             }
             pose = p;
@@ -469,6 +493,30 @@ mod tests {
         let back: ExpertParams = serde_json::from_value(json).unwrap();
         assert_eq!(back, ExpertParams::default());
         assert_eq!(serde_json::to_value(aligned_params).unwrap()["off_axis_cost"], 3.0);
+    }
+
+    /// An expert taking over from a pose yawed 30 degrees off the street
+    /// keeps to the street's axes when given them; charged against its own
+    /// (wrong) yaw it flies the streets as if they were off-axis.
+    #[test]
+    fn the_off_axis_cost_is_charged_against_the_given_street_axes() {
+        let world = l_canyon();
+        let kin = Kinematics::new(&world, 1.0);
+        let skewed = Pose::new([0.0, 0.0, 10.0], std::f64::consts::PI / 6.0);
+        let goal = [60.0, 80.0, 10.0];
+        let field = l_canyon_field(&world, goal);
+        let aligned = ExpertParams { off_axis_cost: 3.0, ..ExpertParams::default() };
+        let on_streets = plan_on_axes(&kin, skewed, 0.0, goal, Some(&field), &aligned).unwrap();
+        let on_own_yaw = plan(&kin, skewed, goal, Some(&field), &aligned).unwrap();
+        let (off_streets, all) = off_axis_metres_from(&kin, skewed, 0.0, &on_streets.actions);
+        let (off_own, _) = off_axis_metres_from(&kin, skewed, 0.0, &on_own_yaw.actions);
+        assert!(off_streets <= 0.1 * all, "{off_streets} of {all} m off the streets' axes");
+        assert!(off_own > off_streets + 9.0, "against its own yaw: {off_own} m off the streets, against the streets': {off_streets} m");
+        let ps = replay(&kin, skewed, &on_streets.actions);
+        assert!(dist3(*ps.last().unwrap(), goal) <= 3.0);
+        // At the benchmark's cost of 1 the axes change nothing.
+        let d = ExpertParams::default();
+        assert_eq!(plan_on_axes(&kin, skewed, 0.0, goal, Some(&field), &d).unwrap().actions, plan(&kin, skewed, goal, Some(&field), &d).unwrap().actions);
     }
 
     #[test]

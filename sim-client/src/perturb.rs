@@ -28,7 +28,7 @@ use rand_chacha::ChaCha8Rng;
 use worldfly_proto::action::Primitive;
 
 use crate::episodes::{stream_seed, Episode, MapContext};
-use crate::expert::{plan, DistanceField, ExpertParams, PlanError};
+use crate::expert::{plan_on_axes, DistanceField, ExpertParams, PlanError};
 use crate::policy::id_hash;
 use crate::takeover::TakeoverEpisode;
 use crate::uav::StepOutcome;
@@ -117,7 +117,7 @@ pub fn perturbed_episodes(
             actions.push(p);
             pose = next;
         }
-        let demo = match plan(&kin, pose, episode.goal, Some(&field), expert) {
+        let demo = match plan_on_axes(&kin, pose, episode.start.yaw, episode.goal, Some(&field), expert) {
             Ok(d) => d,
             Err(reason) => {
                 skipped.push(SkippedFork::Unplanned { step: k, reason });

@@ -33,7 +33,7 @@ use std::path::{Path, PathBuf};
 
 use crate::datagen::{export_from, DatagenError};
 use crate::episodes::{stream_seed, Episode, MapContext, Split};
-use crate::expert::{plan, DistanceField, ExpertParams, PlanError};
+use crate::expert::{plan_on_axes, DistanceField, ExpertParams, PlanError};
 use crate::metrics::EpisodeRecord;
 use crate::policy::id_hash;
 use crate::pose::Pose;
@@ -130,7 +130,7 @@ pub fn takeovers(
     let field = DistanceField::to_goal(&ctx.free, [episode.goal[0], episode.goal[1]]);
     let (mut out, mut failed) = (Vec::new(), Vec::new());
     for k in fork_steps(poses.len(), forks, seed, &episode.id) {
-        let demo = match plan(&kin, poses[k], episode.goal, Some(&field), expert) {
+        let demo = match plan_on_axes(&kin, poses[k], episode.start.yaw, episode.goal, Some(&field), expert) {
             Ok(p) => p,
             Err(e) => {
                 failed.push((k, e));
@@ -166,12 +166,14 @@ pub struct TakeoverReport {
 }
 
 /// The takeover episodes of every rollout in `records` (rollouts of
-/// `episodes`, the train split), written under `dir` like `datagen`
+/// `episodes`, the train split), the forks planned by `expert` (the
+/// benchmark's, or a street-aligned one), written under `dir` like `datagen`
 /// (`train.json` with `expert_from`, one PNG per step), in episode order
 /// whatever order the rollouts finished in.
 #[allow(clippy::too_many_arguments)]
 pub fn export_takeovers(
     bench: &Benchmark,
+    expert: &ExpertParams,
     episodes: &[Episode],
     records: &[EpisodeRecord],
     forks: usize,
@@ -186,7 +188,7 @@ pub fn export_takeovers(
     for r in records {
         let episode = by_id.get(r.id.as_str()).ok_or_else(|| TakeoverError::UnknownEpisode { id: r.id.clone() })?;
         let ctx = bench.context(&episode.map).ok_or_else(|| TakeoverError::UnknownMap { episode: episode.id.clone(), map: episode.map.clone() })?;
-        let (forked, failed) = takeovers(ctx, &bench.expert, episode, r, forks, seed)?;
+        let (forked, failed) = takeovers(ctx, expert, episode, r, forks, seed)?;
         unplanned += failed.len();
         for t in &forked {
             if let Some(a) = t.policy_agreed {
@@ -270,7 +272,7 @@ mod tests {
         records.reverse();
         let dir = tempfile::tempdir().unwrap();
         let cam = CameraParams { width: 16, height: 16, hfov_deg: 90.0 };
-        let r = export_takeovers(&b, &episodes, &records, 2, 5, dir.path(), &cam, &|| {}).unwrap();
+        let r = export_takeovers(&b, &b.expert, &episodes, &records, 2, 5, dir.path(), &cam, &|| {}).unwrap();
         let index: Vec<serde_json::Value> = serde_json::from_str(&std::fs::read_to_string(&r.index).unwrap()).unwrap();
         assert_eq!(index.len(), r.episodes);
         assert!(r.episodes >= 3, "{r:?}");
@@ -291,7 +293,7 @@ mod tests {
         assert!(index.iter().any(|e| e["expert_from"].as_u64().unwrap_or(0) > 0), "some fork is past the start");
         let mut stray = records[0].clone();
         stray.id = "hard-99999".into();
-        let err = export_takeovers(&b, &episodes, &[stray], 2, 5, dir.path(), &cam, &|| {}).unwrap_err();
+        let err = export_takeovers(&b, &b.expert, &episodes, &[stray], 2, 5, dir.path(), &cam, &|| {}).unwrap_err();
         assert!(err.to_string().contains("hard-99999"), "{err}");
     }
 
@@ -341,5 +343,39 @@ mod tests {
         record.yaws.clear();
         let err = takeovers(ctx, &b.expert, &episodes[0], &record, 2, 0).unwrap_err();
         assert!(err.to_string().contains("yaws"), "{err}");
+    }
+
+    /// With the street-aligned expert (`--off-axis-cost 2`) the forks keep
+    /// the policy's flight and reach the goal, and their expert part flies
+    /// fewer metres off the episode's street axes than the benchmark
+    /// expert's from the same forks.
+    #[test]
+    fn aligned_takeovers_keep_to_the_episode_s_street_axes() {
+        let b = crate::splits::two_map_test_benchmark("t");
+        let episodes = b.generate(Split::Hard, 0, 6).unwrap();
+        let aligned = ExpertParams { off_axis_cost: 2.0, ..b.expert };
+        let (mut off_shortest, mut off_aligned, mut forks) = (0.0, 0.0, 0);
+        for (i, episode) in episodes.iter().enumerate() {
+            let ctx = b.context(&episode.map).unwrap();
+            let kin = ctx.kinematics();
+            let record = run_episode(&mut RandomPolicy::new(i as u64 + 3), episode, kin, None, EvalConfig::default()).unwrap();
+            let (shortest, _) = takeovers(ctx, &b.expert, episode, &record, 3, 9).unwrap();
+            let (straight, _) = takeovers(ctx, &aligned, episode, &record, 3, 9).unwrap();
+            for (s, a) in shortest.iter().zip(&straight) {
+                assert_eq!(s.expert_from, a.expert_from, "the same forks");
+                let k = a.expert_from;
+                assert_eq!(a.episode.expert_actions[..k], s.episode.expert_actions[..k], "the policy's prefix is kept");
+                let from = a.episode.expert_poses()[k];
+                let last = apply(*a.episode.expert_poses().last().unwrap(), *a.episode.expert_actions.last().unwrap());
+                let d = (0..3).map(|j| (last.position[j] - episode.goal[j]).powi(2)).sum::<f64>().sqrt();
+                assert!(d <= b.expert.goal_tolerance + 1e-9, "{}: ends {d} m from the goal", a.episode.id);
+                let axis = episode.start.yaw;
+                off_shortest += crate::expert::off_axis_metres_from(&kin, from, axis, &s.episode.expert_actions[k..]).0;
+                off_aligned += crate::expert::off_axis_metres_from(&kin, from, axis, &a.episode.expert_actions[k..]).0;
+                forks += 1;
+            }
+        }
+        assert!(forks >= 6, "{forks}");
+        assert!(off_aligned < 0.5 * off_shortest, "aligned {off_aligned} m, shortest {off_shortest} m off the street axes");
     }
 }
