@@ -335,6 +335,14 @@ struct TakeoverArgs {
     /// takeover labels agree with street-aligned training data.
     #[arg(long, default_value_t = 1.0)]
     off_axis_cost: f64,
+    /// The taking-over expert's planning cost per metre flown more than 12 m
+    /// from the episode's demonstrated route (the street-aligned one with
+    /// --off-axis-cost above 1): above 1 it returns to the instructed route
+    /// and follows it, so that the labels take the streets the instruction
+    /// names; 1 plans the shortest flight to the goal from the fork. See
+    /// `worldfly_sim::corridor`.
+    #[arg(long, default_value_t = 1.0)]
+    off_route_cost: f64,
     #[command(flatten)]
     server: ServerPolicyArgs,
 }
@@ -822,8 +830,12 @@ fn takeover(args: TakeoverArgs) -> Result<()> {
         bail!("--max-steps must be at least 1");
     }
     crate::replan::check_off_axis_cost(args.off_axis_cost, Split::Train).map_err(anyhow::Error::msg)?;
+    crate::corridor::check_off_route_cost(args.off_route_cost).map_err(anyhow::Error::msg)?;
     let bench = load_benchmark()?;
-    let expert = ExpertParams { off_axis_cost: args.off_axis_cost, ..bench.expert };
+    let expert = crate::takeover::TakeoverExpert {
+        params: ExpertParams { off_axis_cost: args.off_axis_cost, ..bench.expert },
+        off_route_cost: args.off_route_cost,
+    };
     let episodes = split_episodes(&bench, Split::Train, args.seed, args.episodes)?;
     let rollouts = args.out.join("rollouts");
     let bar = ProgressBar::new(episodes.len() as u64);
@@ -845,7 +857,16 @@ fn takeover(args: TakeoverArgs) -> Result<()> {
     bar.finish_and_clear();
     println!("rollouts on the train split (recorded in {}):\n{}", rollouts.display(), summary.table());
 
-    let records = crate::eval::read_records(&rollouts.join("episodes.jsonl"))?;
+    let mut records = crate::eval::read_records(&rollouts.join("episodes.jsonl"))?;
+    // The forks' expert follows the demonstrations of its own settings (the
+    // instructed routes of the corridor); the rollouts flew the same episodes.
+    let episodes = replanned_if_aligned(&bench, episodes, &expert.params);
+    let known: std::collections::HashSet<&str> = episodes.iter().map(|e| e.id.as_str()).collect();
+    let before = records.len();
+    records.retain(|r| known.contains(r.id.as_str()));
+    if records.len() < before {
+        println!("{} rollouts skipped: their episodes have no demonstration with --off-axis-cost {}", before - records.len(), args.off_axis_cost);
+    }
     let fork_seed = crate::episodes::stream_seed(args.seed, 0x666f_726b, args.policy_seed); // "fork"
     let camera = CameraParams { width: args.size, height: args.size, ..CameraParams::default() };
     let t = Instant::now();

@@ -29,6 +29,7 @@ use worldfly_proto::action::Primitive;
 
 use crate::pose::Pose;
 use crate::skeleton::Grid;
+use crate::corridor::RouteCorridor;
 use crate::uav::{apply, CollisionWorld, Kinematics, StepOutcome};
 
 /// Planner settings.
@@ -254,23 +255,42 @@ pub fn plan(
     field: Option<&DistanceField>,
     params: &ExpertParams,
 ) -> Result<ExpertPlan, PlanError> {
-    plan_on_axes(kin, start, start.yaw, goal, field, params)
+    plan_steered(kin, start, goal, field, params, &Steering::from_start(start))
 }
 
-/// [`plan`] with the street axes given: flight at a heading off `axis_yaw`
-/// plus multiples of 90 degrees costs [`ExpertParams::off_axis_cost`] per
-/// metre. For an expert that takes over mid-flight (takeover and perturbed
-/// episodes) from a pose whose yaw may itself be off the streets, the axes
-/// are the episode's start yaw, which looks down a street; with the
-/// benchmark's cost of 1 the axes change nothing.
-pub fn plan_on_axes(
+/// What steers an expert that takes over mid-flight (takeover and perturbed
+/// episodes), besides its cost parameters.
+#[derive(Debug, Clone, Copy)]
+pub struct Steering<'a> {
+    /// The street axes: flight at a heading off `axis_yaw` plus multiples of
+    /// 90 degrees costs [`ExpertParams::off_axis_cost`] per metre. From a
+    /// pose whose yaw may itself be off the streets, the episode's start yaw,
+    /// which looks down a street; with the benchmark's cost of 1 the axes
+    /// change nothing.
+    pub axis_yaw: f64,
+    /// The instructed route to return to and follow (see
+    /// [`crate::corridor`]); `None` plans the shortest flight to the goal.
+    pub corridor: Option<&'a RouteCorridor>,
+}
+
+impl Steering<'_> {
+    /// A demonstration's own steering: the start's axes, no corridor.
+    pub fn from_start(start: Pose) -> Self {
+        Steering { axis_yaw: start.yaw, corridor: None }
+    }
+}
+
+/// [`plan`] steered by `steering` (the street axes given, and optionally a
+/// corridor around the instructed route whose outside costs more per metre).
+pub fn plan_steered(
     kin: &Kinematics<'_>,
     start: Pose,
-    axis_yaw: f64,
     goal: [f64; 3],
     field: Option<&DistanceField>,
     params: &ExpertParams,
+    steering: &Steering<'_>,
 ) -> Result<ExpertPlan, PlanError> {
+    let axis_yaw = steering.axis_yaw;
     let t0 = Instant::now();
     if kin.motion_collides(start.position, start.position) {
         return Err(PlanError::StartInCollision(start.position));
@@ -345,6 +365,7 @@ pub fn plan_on_axes(
                 _ => 1.0,
             };
             let factor = if off_axis(axis_yaw, pose.yaw) { sideways * params.off_axis_cost } else { sideways };
+            let factor = factor * steering.corridor.map_or(1.0, |c| c.factor(next.position));
             let ng = g + factor * step_len + params.tie_break;
             let kk = key(&next);
             if best.get(&kk).is_some_and(|&b| b <= ng) {
@@ -506,7 +527,8 @@ mod tests {
         let goal = [60.0, 80.0, 10.0];
         let field = l_canyon_field(&world, goal);
         let aligned = ExpertParams { off_axis_cost: 3.0, ..ExpertParams::default() };
-        let on_streets = plan_on_axes(&kin, skewed, 0.0, goal, Some(&field), &aligned).unwrap();
+        let streets = Steering { axis_yaw: 0.0, corridor: None };
+        let on_streets = plan_steered(&kin, skewed, goal, Some(&field), &aligned, &streets).unwrap();
         let on_own_yaw = plan(&kin, skewed, goal, Some(&field), &aligned).unwrap();
         let (off_streets, all) = off_axis_metres_from(&kin, skewed, 0.0, &on_streets.actions);
         let (off_own, _) = off_axis_metres_from(&kin, skewed, 0.0, &on_own_yaw.actions);
@@ -516,7 +538,43 @@ mod tests {
         assert!(dist3(*ps.last().unwrap(), goal) <= 3.0);
         // At the benchmark's cost of 1 the axes change nothing.
         let d = ExpertParams::default();
-        assert_eq!(plan_on_axes(&kin, skewed, 0.0, goal, Some(&field), &d).unwrap().actions, plan(&kin, skewed, goal, Some(&field), &d).unwrap().actions);
+        assert_eq!(plan_steered(&kin, skewed, goal, Some(&field), &d, &streets).unwrap().actions, plan(&kin, skewed, goal, Some(&field), &d).unwrap().actions);
+    }
+
+    /// A ring of streets around one block: from the south-west corner to the
+    /// middle of the east street the shortest flight goes east then north
+    /// (140 m); the route along the west and north streets (220 m) is only
+    /// taken when a corridor around it makes leaving it dear.
+    #[test]
+    fn a_route_corridor_keeps_the_plan_on_the_instructed_route() {
+        let world = Boxes(vec![
+            [8.0, 8.0, 92.0, 72.0, 40.0],       // the block
+            [-40.0, -40.0, 160.0, -8.0, 40.0],  // south of the south street
+            [-40.0, 88.0, 160.0, 140.0, 40.0],  // north of the north street
+            [-40.0, -8.0, -8.0, 88.0, 40.0],    // west of the west street
+            [108.0, -8.0, 160.0, 88.0, 40.0],   // east of the east street
+        ]);
+        let kin = Kinematics::new(&world, 1.0);
+        let start = Pose::new([0.0, 0.0, 10.0], 0.0);
+        let goal = [100.0, 40.0, 10.0];
+        let free = flight_free_space(&world, [-20.0, -20.0], [120.0, 100.0], 10.0, 1.0, 2.0);
+        let field = DistanceField::to_goal(&free, [goal[0], goal[1]]);
+        let params = ExpertParams::default();
+        let reached_north = |actions: &[Primitive]| replay(&kin, start, actions).iter().map(|p| p[1]).fold(f64::MIN, f64::max);
+        let shortest = plan(&kin, start, goal, Some(&field), &params).unwrap();
+        assert!(reached_north(&shortest.actions) < 50.0, "the shortest flight takes the south and east streets");
+        let route = RouteCorridor::new([[0.0, 0.0, 10.0], [0.0, 80.0, 10.0], [100.0, 80.0, 10.0], [100.0, 40.0, 10.0]], 3.0);
+        let steering = Steering { axis_yaw: 0.0, corridor: Some(&route) };
+        let following = plan_steered(&kin, start, goal, Some(&field), &params, &steering).unwrap();
+        let ps = replay(&kin, start, &following.actions);
+        assert!(reached_north(&following.actions) > 70.0, "the corridor's route takes the north street");
+        assert!(ps.iter().all(|&p| route.distance(p) <= crate::corridor::ROUTE_RADIUS_M), "it never leaves the corridor");
+        assert!(dist3(*ps.last().unwrap(), goal) <= 3.0);
+        assert!(following.length > shortest.length + 50.0, "{} vs {}", following.length, shortest.length);
+        // Cost 1: the corridor changes nothing.
+        let free_route = RouteCorridor::new([[0.0, 0.0, 10.0], [0.0, 80.0, 10.0], [100.0, 80.0, 10.0], [100.0, 40.0, 10.0]], 1.0);
+        let unsteered = plan_steered(&kin, start, goal, Some(&field), &params, &Steering { axis_yaw: 0.0, corridor: Some(&free_route) }).unwrap();
+        assert_eq!(unsteered.actions, shortest.actions);
     }
 
     #[test]

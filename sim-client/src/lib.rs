@@ -52,6 +52,7 @@ pub mod report;
 pub mod frames_out;
 pub mod voting;
 pub mod consensus;
+pub mod corridor;
 pub mod takeover;
 pub mod perturb;
 pub mod uncertainty;

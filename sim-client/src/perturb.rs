@@ -28,7 +28,7 @@ use rand_chacha::ChaCha8Rng;
 use worldfly_proto::action::Primitive;
 
 use crate::episodes::{stream_seed, Episode, MapContext};
-use crate::expert::{plan_on_axes, DistanceField, ExpertParams, PlanError};
+use crate::expert::{plan_steered, DistanceField, ExpertParams, PlanError, Steering};
 use crate::policy::id_hash;
 use crate::takeover::TakeoverEpisode;
 use crate::uav::StepOutcome;
@@ -117,7 +117,8 @@ pub fn perturbed_episodes(
             actions.push(p);
             pose = next;
         }
-        let demo = match plan_on_axes(&kin, pose, episode.start.yaw, episode.goal, Some(&field), expert) {
+        let steering = Steering { axis_yaw: episode.start.yaw, corridor: None };
+        let demo = match plan_steered(&kin, pose, episode.goal, Some(&field), expert, &steering) {
             Ok(d) => d,
             Err(reason) => {
                 skipped.push(SkippedFork::Unplanned { step: k, reason });

@@ -33,7 +33,8 @@ use std::path::{Path, PathBuf};
 
 use crate::datagen::{export_from, DatagenError};
 use crate::episodes::{stream_seed, Episode, MapContext, Split};
-use crate::expert::{plan_on_axes, DistanceField, ExpertParams, PlanError};
+use crate::corridor::RouteCorridor;
+use crate::expert::{plan_steered, DistanceField, ExpertParams, PlanError, Steering};
 use crate::metrics::EpisodeRecord;
 use crate::policy::id_hash;
 use crate::pose::Pose;
@@ -105,12 +106,32 @@ pub fn fork_steps(visited: usize, forks: usize, seed: u64, episode_id: &str) -> 
     steps
 }
 
-/// The takeover episodes of one rollout of `episode` (see the module docs).
-/// Forks from which the expert finds no route are skipped (returned as the
-/// second value, with the planner's reason).
+/// The expert that takes over at a fork.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TakeoverExpert {
+    /// Its planning costs (the benchmark's, or a street-aligned one).
+    pub params: ExpertParams,
+    /// Cost per metre flown outside the corridor around the episode's
+    /// demonstration (see [`crate::corridor`]): above 1 the expert returns
+    /// to the instructed route and follows it; 1 plans the shortest flight
+    /// to the goal, whatever streets that takes.
+    pub off_route_cost: f64,
+}
+
+impl TakeoverExpert {
+    /// The shortest-flight expert with `params` (no corridor).
+    pub fn goal_seeking(params: ExpertParams) -> Self {
+        TakeoverExpert { params, off_route_cost: 1.0 }
+    }
+}
+
+/// The takeover episodes of one rollout of `episode` (see the module docs);
+/// `episode`'s demonstration is the instructed route that the expert's
+/// corridor follows. Forks from which the expert finds no route are skipped
+/// (returned as the second value, with the planner's reason).
 pub fn takeovers(
     ctx: &MapContext,
-    expert: &ExpertParams,
+    expert: &TakeoverExpert,
     episode: &Episode,
     record: &EpisodeRecord,
     forks: usize,
@@ -128,9 +149,12 @@ pub fn takeovers(
     }
     let kin = ctx.kinematics();
     let field = DistanceField::to_goal(&ctx.free, [episode.goal[0], episode.goal[1]]);
+    let corridor = (expert.off_route_cost != 1.0)
+        .then(|| RouteCorridor::new(episode.expert_poses().iter().map(|p| p.position), expert.off_route_cost));
+    let steering = Steering { axis_yaw: episode.start.yaw, corridor: corridor.as_ref() };
     let (mut out, mut failed) = (Vec::new(), Vec::new());
     for k in fork_steps(poses.len(), forks, seed, &episode.id) {
-        let demo = match plan_on_axes(&kin, poses[k], episode.start.yaw, episode.goal, Some(&field), expert) {
+        let demo = match plan_steered(&kin, poses[k], episode.goal, Some(&field), &expert.params, &steering) {
             Ok(p) => p,
             Err(e) => {
                 failed.push((k, e));
@@ -166,14 +190,14 @@ pub struct TakeoverReport {
 }
 
 /// The takeover episodes of every rollout in `records` (rollouts of
-/// `episodes`, the train split), the forks planned by `expert` (the
-/// benchmark's, or a street-aligned one), written under `dir` like `datagen`
+/// `episodes`, the train split, whose demonstrations are the instructed
+/// routes), the forks planned by `expert`, written under `dir` like `datagen`
 /// (`train.json` with `expert_from`, one PNG per step), in episode order
 /// whatever order the rollouts finished in.
 #[allow(clippy::too_many_arguments)]
 pub fn export_takeovers(
     bench: &Benchmark,
-    expert: &ExpertParams,
+    expert: &TakeoverExpert,
     episodes: &[Episode],
     records: &[EpisodeRecord],
     forks: usize,
@@ -272,7 +296,7 @@ mod tests {
         records.reverse();
         let dir = tempfile::tempdir().unwrap();
         let cam = CameraParams { width: 16, height: 16, hfov_deg: 90.0 };
-        let r = export_takeovers(&b, &b.expert, &episodes, &records, 2, 5, dir.path(), &cam, &|| {}).unwrap();
+        let r = export_takeovers(&b, &TakeoverExpert::goal_seeking(b.expert), &episodes, &records, 2, 5, dir.path(), &cam, &|| {}).unwrap();
         let index: Vec<serde_json::Value> = serde_json::from_str(&std::fs::read_to_string(&r.index).unwrap()).unwrap();
         assert_eq!(index.len(), r.episodes);
         assert!(r.episodes >= 3, "{r:?}");
@@ -293,7 +317,7 @@ mod tests {
         assert!(index.iter().any(|e| e["expert_from"].as_u64().unwrap_or(0) > 0), "some fork is past the start");
         let mut stray = records[0].clone();
         stray.id = "hard-99999".into();
-        let err = export_takeovers(&b, &b.expert, &episodes, &[stray], 2, 5, dir.path(), &cam, &|| {}).unwrap_err();
+        let err = export_takeovers(&b, &TakeoverExpert::goal_seeking(b.expert), &episodes, &[stray], 2, 5, dir.path(), &cam, &|| {}).unwrap_err();
         assert!(err.to_string().contains("hard-99999"), "{err}");
     }
 
@@ -318,7 +342,7 @@ mod tests {
             let mut policy = RandomPolicy::new(i as u64 + 3);
             let record = run_episode(&mut policy, episode, ctx.kinematics(), None, EvalConfig::default()).unwrap();
             let visited = visited_poses(&record).unwrap();
-            let (tk, failed) = takeovers(ctx, &b.expert, episode, &record, 3, 9).unwrap();
+            let (tk, failed) = takeovers(ctx, &TakeoverExpert::goal_seeking(b.expert), episode, &record, 3, 9).unwrap();
             assert_eq!(tk.len() + failed.len(), fork_steps(visited.len(), 3, 9, &episode.id).len());
             for t in &tk {
                 let k = t.expert_from;
@@ -341,7 +365,7 @@ mod tests {
         let ctx = b.context(&episodes[0].map).unwrap();
         let mut record = run_episode(&mut RandomPolicy::new(1), &episodes[0], ctx.kinematics(), None, EvalConfig::default()).unwrap();
         record.yaws.clear();
-        let err = takeovers(ctx, &b.expert, &episodes[0], &record, 2, 0).unwrap_err();
+        let err = takeovers(ctx, &TakeoverExpert::goal_seeking(b.expert), &episodes[0], &record, 2, 0).unwrap_err();
         assert!(err.to_string().contains("yaws"), "{err}");
     }
 
@@ -353,13 +377,13 @@ mod tests {
     fn aligned_takeovers_keep_to_the_episode_s_street_axes() {
         let b = crate::splits::two_map_test_benchmark("t");
         let episodes = b.generate(Split::Hard, 0, 6).unwrap();
-        let aligned = ExpertParams { off_axis_cost: 2.0, ..b.expert };
+        let aligned = TakeoverExpert::goal_seeking(ExpertParams { off_axis_cost: 2.0, ..b.expert });
         let (mut off_shortest, mut off_aligned, mut forks) = (0.0, 0.0, 0);
         for (i, episode) in episodes.iter().enumerate() {
             let ctx = b.context(&episode.map).unwrap();
             let kin = ctx.kinematics();
             let record = run_episode(&mut RandomPolicy::new(i as u64 + 3), episode, kin, None, EvalConfig::default()).unwrap();
-            let (shortest, _) = takeovers(ctx, &b.expert, episode, &record, 3, 9).unwrap();
+            let (shortest, _) = takeovers(ctx, &TakeoverExpert::goal_seeking(b.expert), episode, &record, 3, 9).unwrap();
             let (straight, _) = takeovers(ctx, &aligned, episode, &record, 3, 9).unwrap();
             for (s, a) in shortest.iter().zip(&straight) {
                 assert_eq!(s.expert_from, a.expert_from, "the same forks");
@@ -377,5 +401,49 @@ mod tests {
         }
         assert!(forks >= 6, "{forks}");
         assert!(off_aligned < 0.5 * off_shortest, "aligned {off_aligned} m, shortest {off_shortest} m off the street axes");
+    }
+
+    /// With a route corridor (`--off-route-cost`) the expert flies back to
+    /// the episode's demonstrated route from wherever the policy went and,
+    /// once back, stays on it; every takeover still replays the policy's
+    /// flight and reaches the goal (that the corridor picks the instructed
+    /// route over a shorter one: `expert::tests`).
+    #[test]
+    fn route_following_takeovers_return_to_the_instructed_route() {
+        let b = crate::splits::two_map_test_benchmark("r");
+        let episodes = b.generate(Split::Hard, 0, 8).unwrap();
+        let shortest = TakeoverExpert::goal_seeking(b.expert);
+        let following = TakeoverExpert { params: b.expert, off_route_cost: 3.0 };
+        let mut off_forks = 0;
+        for (i, episode) in episodes.iter().enumerate() {
+            let ctx = b.context(&episode.map).unwrap();
+            let record = run_episode(&mut RandomPolicy::new(i as u64 + 21), episode, ctx.kinematics(), None, EvalConfig::default()).unwrap();
+            let route = RouteCorridor::new(episode.expert_poses().iter().map(|p| p.position), 3.0);
+            let (a, _) = takeovers(ctx, &shortest, episode, &record, 3, 9).unwrap();
+            let (f, _) = takeovers(ctx, &following, episode, &record, 3, 9).unwrap();
+            // Steps of the expert's part before it is back within the corridor.
+            let steps_out = |t: &TakeoverEpisode| {
+                let poses = t.episode.expert_poses();
+                poses[t.expert_from..].iter().take_while(|p| route.distance(p.position) > crate::corridor::ROUTE_RADIUS_M).count()
+            };
+            for (s, t) in a.iter().zip(&f) {
+                assert_eq!(s.expert_from, t.expert_from, "the same forks");
+                let k = t.expert_from;
+                assert_eq!(t.episode.expert_actions[..k], s.episode.expert_actions[..k], "the policy's prefix is kept");
+                let poses = t.episode.expert_poses();
+                let last = apply(*poses.last().unwrap(), *t.episode.expert_actions.last().unwrap());
+                let d = (0..3).map(|j| (last.position[j] - episode.goal[j]).powi(2)).sum::<f64>().sqrt();
+                assert!(d <= b.expert.goal_tolerance + 1e-9, "{}: ends {d} m from the goal", t.episode.id);
+                let back = steps_out(t);
+                let after: Vec<f64> = poses[k + back..].iter().map(|p| route.distance(p.position)).collect();
+                assert!(
+                    after.iter().all(|&d| d <= crate::corridor::ROUTE_RADIUS_M + 3.0),
+                    "{}: leaves the route again after rejoining it: {after:?}",
+                    t.episode.id
+                );
+                off_forks += usize::from(route.distance(poses[k].position) > crate::corridor::ROUTE_RADIUS_M);
+            }
+        }
+        assert!(off_forks >= 3, "only {off_forks} forks off the route");
     }
 }
