@@ -336,11 +336,12 @@ struct TakeoverArgs {
     #[arg(long, default_value_t = 1.0)]
     off_axis_cost: f64,
     /// The taking-over expert's planning cost per metre flown more than 12 m
-    /// from the episode's demonstrated route (the street-aligned one with
-    /// --off-axis-cost above 1): above 1 it returns to the instructed route
-    /// and follows it, so that the labels take the streets the instruction
-    /// names; 1 plans the shortest flight to the goal from the fork. See
-    /// `worldfly_sim::corridor`.
+    /// from the episode's demonstrated route (the street-aligned
+    /// demonstration with --off-axis-cost above 1, which in a few episodes
+    /// strays from the streets the words name): above 1 it returns to the
+    /// instructed route and follows it, so that the labels take the streets
+    /// the instruction names; 1 plans the shortest flight to the goal from
+    /// the fork. See `worldfly_sim::corridor`.
     #[arg(long, default_value_t = 1.0)]
     off_route_cost: f64,
     #[command(flatten)]

@@ -11,7 +11,13 @@
 //! demonstration makes the expert return to the instructed route by the
 //! cheapest way (back to a missed junction, if need be) and follow it to the
 //! goal, the "return to the path" oracle of vision-and-language navigation.
-//! Not in the paper (it trains on expert demonstrations only).
+//! The corridor is the demonstration of the expert in use: with
+//! `--off-axis-cost` above 1 the street-aligned one, which keeps to the
+//! instruction's streets but in 6.8 % of the first 1,200 train episodes
+//! strays more than 30 m from the benchmark demonstration the words were
+//! written from (see `crate::replan`), so there "the instructed route" is
+//! the aligned expert's reading of it. Not in the paper (it trains on
+//! expert demonstrations only).
 
 /// Half-width of the corridor, metres: the benchmark's success radius, about
 /// half the widest street (10-24 m), so a flight along the route's street
@@ -28,16 +34,18 @@ pub struct RouteCorridor {
 
 impl RouteCorridor {
     /// The corridor around the polyline through `positions` (x, y of each;
-    /// altitude is ignored). `off_route_cost` is at least 1 (the planner's
-    /// heuristic stays a lower bound), checked by [`check_off_route_cost`].
-    pub fn new(positions: impl IntoIterator<Item = [f64; 3]>, off_route_cost: f64) -> Self {
+    /// altitude is ignored). An `off_route_cost` below 1 or not finite is
+    /// refused ([`check_off_route_cost`]): the planner's heuristic must stay
+    /// a lower bound.
+    pub fn new(positions: impl IntoIterator<Item = [f64; 3]>, off_route_cost: f64) -> Result<Self, String> {
+        check_off_route_cost(off_route_cost)?;
         let mut points: Vec<[f64; 2]> = Vec::new();
         for p in positions {
             if points.last() != Some(&[p[0], p[1]]) {
                 points.push([p[0], p[1]]);
             }
         }
-        RouteCorridor { points, radius: ROUTE_RADIUS_M, off_route_cost }
+        Ok(RouteCorridor { points, radius: ROUTE_RADIUS_M, off_route_cost })
     }
 
     /// Ground distance from `p` to the route, metres (infinite for an empty route).
@@ -91,16 +99,17 @@ mod tests {
     #[test]
     fn distance_and_factor_follow_the_polyline() {
         // An L: east 100 m, then north 50 m.
-        let c = RouteCorridor::new([[0.0, 0.0, 9.0], [0.0, 0.0, 9.0], [100.0, 0.0, 9.0], [100.0, 50.0, 9.0]], 3.0);
+        let c = RouteCorridor::new([[0.0, 0.0, 9.0], [0.0, 0.0, 9.0], [100.0, 0.0, 9.0], [100.0, 50.0, 9.0]], 3.0).unwrap();
         assert_eq!(c.points.len(), 3, "repeated positions (turns) collapse");
         assert!((c.distance([50.0, 5.0, 0.0]) - 5.0).abs() < 1e-9);
         assert!((c.distance([110.0, 25.0, 0.0]) - 10.0).abs() < 1e-9);
         assert!((c.distance([-3.0, -4.0, 0.0]) - 5.0).abs() < 1e-9, "past the start: the distance to the start");
         assert_eq!(c.factor([50.0, 12.0, 0.0]), 1.0);
         assert_eq!(c.factor([50.0, 12.5, 0.0]), 3.0);
-        assert_eq!(RouteCorridor::new([[0.0, 0.0, 0.0]], 3.0).distance([3.0, 4.0, 0.0]), 5.0);
-        assert_eq!(RouteCorridor::new([[0.0, 0.0, 0.0]], 1.0).factor([300.0, 0.0, 0.0]), 1.0, "cost 1: no corridor");
-        assert_eq!(RouteCorridor::new(Vec::<[f64; 3]>::new(), 3.0).distance([0.0; 3]), f64::INFINITY);
+        assert_eq!(RouteCorridor::new([[0.0, 0.0, 0.0]], 3.0).unwrap().distance([3.0, 4.0, 0.0]), 5.0);
+        assert_eq!(RouteCorridor::new([[0.0, 0.0, 0.0]], 1.0).unwrap().factor([300.0, 0.0, 0.0]), 1.0, "cost 1: no corridor");
+        assert_eq!(RouteCorridor::new(Vec::<[f64; 3]>::new(), 3.0).unwrap().distance([0.0; 3]), f64::INFINITY);
+        assert!(RouteCorridor::new([[0.0, 0.0, 0.0]], 0.5).unwrap_err().contains("--off-route-cost"));
     }
 
     #[test]

@@ -563,7 +563,7 @@ mod tests {
         let reached_north = |actions: &[Primitive]| replay(&kin, start, actions).iter().map(|p| p[1]).fold(f64::MIN, f64::max);
         let shortest = plan(&kin, start, goal, Some(&field), &params).unwrap();
         assert!(reached_north(&shortest.actions) < 50.0, "the shortest flight takes the south and east streets");
-        let route = RouteCorridor::new([[0.0, 0.0, 10.0], [0.0, 80.0, 10.0], [100.0, 80.0, 10.0], [100.0, 40.0, 10.0]], 3.0);
+        let route = RouteCorridor::new([[0.0, 0.0, 10.0], [0.0, 80.0, 10.0], [100.0, 80.0, 10.0], [100.0, 40.0, 10.0]], 3.0).unwrap();
         let steering = Steering { axis_yaw: 0.0, corridor: Some(&route) };
         let following = plan_steered(&kin, start, goal, Some(&field), &params, &steering).unwrap();
         let ps = replay(&kin, start, &following.actions);
@@ -572,7 +572,7 @@ mod tests {
         assert!(dist3(*ps.last().unwrap(), goal) <= 3.0);
         assert!(following.length > shortest.length + 50.0, "{} vs {}", following.length, shortest.length);
         // Cost 1: the corridor changes nothing.
-        let free_route = RouteCorridor::new([[0.0, 0.0, 10.0], [0.0, 80.0, 10.0], [100.0, 80.0, 10.0], [100.0, 40.0, 10.0]], 1.0);
+        let free_route = RouteCorridor::new([[0.0, 0.0, 10.0], [0.0, 80.0, 10.0], [100.0, 80.0, 10.0], [100.0, 40.0, 10.0]], 1.0).unwrap();
         let unsteered = plan_steered(&kin, start, goal, Some(&field), &params, &Steering { axis_yaw: 0.0, corridor: Some(&free_route) }).unwrap();
         assert_eq!(unsteered.actions, shortest.actions);
     }

@@ -208,6 +208,36 @@ mod tests {
         assert!((8..16).any(|s| perturbed_episodes(ctx, &b.expert, e, params, s).0 != s7), "the seed matters");
     }
 
+    /// With the street-aligned expert on its own (replanned)
+    /// demonstrations, the recoveries fly fewer metres off the episode's
+    /// street axes than the benchmark expert's from the same demonstrations
+    /// would have to: the axes are the episode's, not the perturbed pose's.
+    #[test]
+    fn aligned_recoveries_keep_to_the_episode_s_street_axes() {
+        let b = crate::splits::two_map_test_benchmark("p");
+        let aligned = ExpertParams { off_axis_cost: 2.0, ..b.expert };
+        let episodes = crate::replan::replan_demonstrations(&b, &b.generate(Split::Hard, 0, 4).unwrap(), &aligned).0;
+        let params = PerturbParams { forks: 3, max_perturbation: 2 };
+        let (mut off_shortest, mut off_aligned, mut made) = (0.0, 0.0, 0);
+        for episode in &episodes {
+            let ctx = b.context(&episode.map).unwrap();
+            let kin = ctx.kinematics();
+            let (s, _) = perturbed_episodes(ctx, &b.expert, episode, params, 7);
+            let (a, _) = perturbed_episodes(ctx, &aligned, episode, params, 7);
+            for (s, a) in s.iter().zip(&a) {
+                assert_eq!(s.expert_from, a.expert_from, "the same perturbations");
+                let k = a.expert_from;
+                assert_eq!(a.episode.expert_actions[..k], s.episode.expert_actions[..k]);
+                let from = a.episode.expert_poses()[k];
+                off_shortest += crate::expert::off_axis_metres_from(&kin, from, episode.start.yaw, &s.episode.expert_actions[k..]).0;
+                off_aligned += crate::expert::off_axis_metres_from(&kin, from, episode.start.yaw, &a.episode.expert_actions[k..]).0;
+                made += 1;
+            }
+        }
+        assert!(made >= 6, "{made}");
+        assert!(off_aligned < 0.5 * off_shortest, "aligned {off_aligned} m, shortest {off_shortest} m off the street axes");
+    }
+
     #[test]
     fn zero_forks_or_perturbations_are_refused_by_name() {
         let e = PerturbParams { forks: 0, max_perturbation: 1 }.check().unwrap_err();

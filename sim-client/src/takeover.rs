@@ -66,6 +66,8 @@ pub enum TakeoverError {
     UnknownEpisode { id: String },
     #[error("episode {episode}: no map named {map:?}")]
     UnknownMap { episode: String, map: String },
+    #[error("the takeover expert: {0}")]
+    Expert(String),
     #[error(transparent)]
     Export(#[from] DatagenError),
 }
@@ -150,7 +152,9 @@ pub fn takeovers(
     let kin = ctx.kinematics();
     let field = DistanceField::to_goal(&ctx.free, [episode.goal[0], episode.goal[1]]);
     let corridor = (expert.off_route_cost != 1.0)
-        .then(|| RouteCorridor::new(episode.expert_poses().iter().map(|p| p.position), expert.off_route_cost));
+        .then(|| RouteCorridor::new(episode.expert_poses().iter().map(|p| p.position), expert.off_route_cost))
+        .transpose()
+        .map_err(TakeoverError::Expert)?;
     let steering = Steering { axis_yaw: episode.start.yaw, corridor: corridor.as_ref() };
     let (mut out, mut failed) = (Vec::new(), Vec::new());
     for k in fork_steps(poses.len(), forks, seed, &episode.id) {
@@ -414,11 +418,11 @@ mod tests {
         let episodes = b.generate(Split::Hard, 0, 8).unwrap();
         let shortest = TakeoverExpert::goal_seeking(b.expert);
         let following = TakeoverExpert { params: b.expert, off_route_cost: 3.0 };
-        let mut off_forks = 0;
+        let (mut off_forks, mut changed, mut out_shortest, mut out_following) = (0, 0, 0.0, 0.0);
         for (i, episode) in episodes.iter().enumerate() {
             let ctx = b.context(&episode.map).unwrap();
             let record = run_episode(&mut RandomPolicy::new(i as u64 + 21), episode, ctx.kinematics(), None, EvalConfig::default()).unwrap();
-            let route = RouteCorridor::new(episode.expert_poses().iter().map(|p| p.position), 3.0);
+            let route = RouteCorridor::new(episode.expert_poses().iter().map(|p| p.position), 3.0).unwrap();
             let (a, _) = takeovers(ctx, &shortest, episode, &record, 3, 9).unwrap();
             let (f, _) = takeovers(ctx, &following, episode, &record, 3, 9).unwrap();
             // Steps of the expert's part before it is back within the corridor.
@@ -442,8 +446,35 @@ mod tests {
                     t.episode.id
                 );
                 off_forks += usize::from(route.distance(poses[k].position) > crate::corridor::ROUTE_RADIUS_M);
+                changed += usize::from(s.episode.expert_actions != t.episode.expert_actions);
+                out_shortest += metres_outside(&route, &s.episode.expert_poses()[k..]);
+                out_following += metres_outside(&route, &poses[k..]);
             }
         }
         assert!(off_forks >= 3, "only {off_forks} forks off the route");
+        // The corridor is in use: some forks are labelled otherwise, and
+        // over all of them fewer metres are flown outside the route.
+        assert!(changed >= 1, "no fork's plan changed with the corridor");
+        assert!(out_following < out_shortest, "metres outside the route: following {out_following}, shortest {out_shortest}");
+    }
+
+    /// Metres flown between consecutive `poses` whose end lies outside the corridor.
+    fn metres_outside(route: &RouteCorridor, poses: &[Pose]) -> f64 {
+        poses
+            .windows(2)
+            .filter(|w| route.distance(w[1].position) > crate::corridor::ROUTE_RADIUS_M)
+            .map(|w| (0..3).map(|j| (w[1].position[j] - w[0].position[j]).powi(2)).sum::<f64>().sqrt())
+            .sum()
+    }
+
+    /// A corridor cost below 1 would make the planner's heuristic overestimate: refused by name.
+    #[test]
+    fn an_off_route_cost_below_one_is_refused() {
+        let b = crate::splits::two_map_test_benchmark("r");
+        let episode = &b.generate(Split::Hard, 0, 1).unwrap()[0];
+        let ctx = b.context(&episode.map).unwrap();
+        let record = run_episode(&mut RandomPolicy::new(2), episode, ctx.kinematics(), None, EvalConfig::default()).unwrap();
+        let err = takeovers(ctx, &TakeoverExpert { params: b.expert, off_route_cost: 0.5 }, episode, &record, 2, 0).unwrap_err();
+        assert!(err.to_string().contains("--off-route-cost 0.5"), "{err}");
     }
 }
