@@ -19,6 +19,8 @@
 //! the aligned expert's reading of it. Not in the paper (it trains on
 //! expert demonstrations only).
 
+use crate::skeleton::point_segment_distance;
+
 /// Half-width of the corridor, metres: the benchmark's success radius, about
 /// half the widest street (10-24 m), so a flight along the route's street
 /// stays inside while a parallel street a block away does not.
@@ -53,8 +55,8 @@ impl RouteCorridor {
         let q = [p[0], p[1]];
         match self.points.as_slice() {
             [] => f64::INFINITY,
-            [only] => dist2(q, *only),
-            pts => pts.windows(2).map(|w| segment_distance(q, w[0], w[1])).fold(f64::INFINITY, f64::min),
+            [only] => point_segment_distance(q, *only, *only),
+            pts => pts.windows(2).map(|w| point_segment_distance(q, w[0], w[1])).fold(f64::INFINITY, f64::min),
         }
     }
 
@@ -79,17 +81,6 @@ pub fn check_off_route_cost(cost: f64) -> Result<(), String> {
             "invalid --off-route-cost {cost}: must be a finite number of at least 1 (a planning cost per metre outside the instructed route; 1 plans the shortest flight to the goal)"
         ))
     }
-}
-
-fn dist2(a: [f64; 2], b: [f64; 2]) -> f64 {
-    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
-}
-
-fn segment_distance(p: [f64; 2], a: [f64; 2], b: [f64; 2]) -> f64 {
-    let (abx, aby) = (b[0] - a[0], b[1] - a[1]);
-    let len2 = abx * abx + aby * aby;
-    let t = if len2 > 0.0 { (((p[0] - a[0]) * abx + (p[1] - a[1]) * aby) / len2).clamp(0.0, 1.0) } else { 0.0 };
-    dist2(p, [a[0] + t * abx, a[1] + t * aby])
 }
 
 #[cfg(test)]
