@@ -253,6 +253,11 @@ struct DatagenArgs {
     /// `ExpertParams::off_axis_cost`.
     #[arg(long, default_value_t = 1.0)]
     off_axis_cost: f64,
+    /// Train split only: fly at least this many metres before every turn
+    /// and before the Stop in 3 m steps (the same route, in finer steps;
+    /// 0 = the expert's own moves). See `sim-client/src/approach.rs`.
+    #[arg(long, default_value_t = 0.0, value_name = "METRES")]
+    slow_approach: f64,
     #[command(flatten)]
     llm: LlmArgs,
 }
@@ -746,9 +751,25 @@ fn replanned_if_aligned(bench: &Benchmark, episodes: Vec<Episode>, expert: &Expe
 
 fn datagen(args: DatagenArgs) -> Result<()> {
     crate::replan::check_off_axis_cost(args.off_axis_cost, args.split).map_err(anyhow::Error::msg)?;
+    crate::approach::check_slow_approach(args.slow_approach, args.split).map_err(anyhow::Error::msg)?;
     let bench = load_benchmark()?;
     let expert = ExpertParams { off_axis_cost: args.off_axis_cost, ..bench.expert };
     let mut episodes = replanned_if_aligned(&bench, split_episodes(&bench, args.split, args.seed, args.episodes)?, &expert);
+    if args.slow_approach > 0.0 {
+        let (slowed, summary) = crate::approach::slow_approaches(&bench, episodes, args.slow_approach);
+        for (id, why) in &summary.kept {
+            eprintln!("kept {id} as it was: {why}");
+        }
+        println!(
+            "slowed the approaches of {} of {} demonstrations over {} m: {} more actions ({} kept as they were)",
+            summary.slowed,
+            slowed.len(),
+            args.slow_approach,
+            summary.added_actions,
+            summary.kept.len()
+        );
+        episodes = slowed;
+    }
     apply_llm(&mut episodes, &args.llm)?;
     let camera = CameraParams { width: args.size, height: args.size, ..CameraParams::default() };
     let bar = ProgressBar::new(episodes.len() as u64);

@@ -229,7 +229,8 @@ impl Ord for HeapItem {
     }
 }
 
-fn dist3(a: [f64; 3], b: [f64; 3]) -> f64 {
+/// Euclidean distance between two points, metres.
+pub(crate) fn dist3(a: [f64; 3], b: [f64; 3]) -> f64 {
     ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
 }
 

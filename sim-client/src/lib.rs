@@ -59,3 +59,4 @@ pub mod uncertainty;
 pub mod compare;
 pub mod failures;
 pub mod replan;
+pub mod approach;
