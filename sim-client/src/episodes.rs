@@ -113,6 +113,18 @@ impl Episode {
         }
         poses
     }
+
+    /// Metres from where the demonstration ends (the last pose after the
+    /// last action) to `goal` (a test aid for the generators of new
+    /// demonstrations: takeover, perturb).
+    #[cfg(test)]
+    pub(crate) fn demonstration_end_distance(&self, goal: [f64; 3]) -> f64 {
+        let last = match (self.expert_poses().last(), self.expert_actions.last()) {
+            (Some(&p), Some(&a)) => apply(p, a),
+            _ => self.start,
+        };
+        crate::expert::dist3(last.position, goal)
+    }
 }
 
 /// Sampling limits (metres, steps).

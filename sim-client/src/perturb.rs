@@ -140,7 +140,6 @@ pub fn perturbed_episodes(
 mod tests {
     use super::*;
     use crate::episodes::Split;
-    use crate::uav::apply;
 
     /// Every perturbed episode replays the demonstration up to its fork, then
     /// 1..=M collision-free moves (the first not the expert's), then reaches
@@ -177,8 +176,7 @@ mod tests {
                     assert!(!matches!(a, Primitive::Up3m | Primitive::Down3m), "{}: a vertical move, which the expert cannot undo", t.episode.id);
                     assert!(matches!(kin.step(w[0], a), StepOutcome::Moved(_)), "{}: step {i} collides", t.episode.id);
                 }
-                let last = apply(*poses.last().unwrap(), *t.episode.expert_actions.last().unwrap());
-                let d = (0..3).map(|j| (last.position[j] - episode.goal[j]).powi(2)).sum::<f64>().sqrt();
+                let d = t.episode.demonstration_end_distance(episode.goal);
                 assert!(d <= b.expert.goal_tolerance + 1e-9, "{}: ends {d} m from the goal", t.episode.id);
                 assert_eq!(t.episode.expert_actions.last(), Some(&Primitive::Stop));
                 assert_eq!(t.episode.instruction, episode.instruction);

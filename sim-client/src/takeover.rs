@@ -352,8 +352,7 @@ mod tests {
                 let k = t.expert_from;
                 let poses = t.episode.expert_poses();
                 assert_eq!(poses[..=k], visited[..=k], "{}: the prefix is the policy's flight", t.episode.id);
-                let last = apply(*poses.last().unwrap(), *t.episode.expert_actions.last().unwrap());
-                let d = (0..3).map(|j| (last.position[j] - episode.goal[j]).powi(2)).sum::<f64>().sqrt();
+                let d = t.episode.demonstration_end_distance(episode.goal);
                 assert!(d <= b.expert.goal_tolerance + 1e-9, "{}: ends {d} m from the goal", t.episode.id);
                 assert_eq!(t.episode.expert_actions.last(), Some(&Primitive::Stop));
                 assert_eq!(t.episode.instruction, episode.instruction);
@@ -394,8 +393,7 @@ mod tests {
                 let k = a.expert_from;
                 assert_eq!(a.episode.expert_actions[..k], s.episode.expert_actions[..k], "the policy's prefix is kept");
                 let from = a.episode.expert_poses()[k];
-                let last = apply(*a.episode.expert_poses().last().unwrap(), *a.episode.expert_actions.last().unwrap());
-                let d = (0..3).map(|j| (last.position[j] - episode.goal[j]).powi(2)).sum::<f64>().sqrt();
+                let d = a.episode.demonstration_end_distance(episode.goal);
                 assert!(d <= b.expert.goal_tolerance + 1e-9, "{}: ends {d} m from the goal", a.episode.id);
                 let axis = episode.start.yaw;
                 off_shortest += crate::expert::off_axis_metres_from(&kin, from, axis, &s.episode.expert_actions[k..]).0;
@@ -435,8 +433,7 @@ mod tests {
                 let k = t.expert_from;
                 assert_eq!(t.episode.expert_actions[..k], s.episode.expert_actions[..k], "the policy's prefix is kept");
                 let poses = t.episode.expert_poses();
-                let last = apply(*poses.last().unwrap(), *t.episode.expert_actions.last().unwrap());
-                let d = (0..3).map(|j| (last.position[j] - episode.goal[j]).powi(2)).sum::<f64>().sqrt();
+                let d = t.episode.demonstration_end_distance(episode.goal);
                 assert!(d <= b.expert.goal_tolerance + 1e-9, "{}: ends {d} m from the goal", t.episode.id);
                 let back = steps_out(t);
                 let after: Vec<f64> = poses[k + back..].iter().map(|p| route.distance(p.position)).collect();
