@@ -10,6 +10,7 @@
 //! * [`flow`]: flow-matching loss, Euler sampler, action normalisation and decoding.
 //! * [`plan`]: `WorldFly`, the bundled model, and its batched `plan` API.
 //! * [`checkpoint`]: save a `VarMap` to safetensors atomically, load with mmap, directory SHA-256.
+pub mod average;
 pub mod codec;
 pub mod text;
 pub mod checkpoint;

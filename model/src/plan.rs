@@ -597,13 +597,7 @@ impl WorldFly {
 /// Writes a model directory from variables: `config.json`, `tokenizer.json`,
 /// and one `model.safetensors` with the tensors of all `varmaps` (e.g. the
 /// VAE's VarMap with `vae.*` names and the policy's with `text.*` /
-/// `transformer.*`).
-///
-/// The directory appears whole or not at all: the files are written into a
-/// temporary sibling (`.NAME.tmp-PID`), synced, and the sibling is renamed to
-/// `dir`, so a kill or a failed write never leaves a directory that looks
-/// like a model but misses a file. `dir` must not exist or be empty; a
-/// directory that holds anything is refused, never overwritten in place.
+/// `transformer.*`), whole or not at all ([`write_model_dir`]).
 pub fn save_model_dir(
     dir: &Path,
     cfg: &WorldFlyConfig,
@@ -611,6 +605,26 @@ pub fn save_model_dir(
     varmaps: &[&VarMap],
 ) -> Result<(), ModelError> {
     cfg.validate()?;
+    write_model_dir(dir, |tmp| {
+        cfg.save(&tmp.join(CONFIG_FILE))?;
+        let tok = tmp.join(TOKENIZER_FILE);
+        tokenizer.save(&tok).map_err(|e| ModelError::file(dir.join(TOKENIZER_FILE), e))?;
+        checkpoint::save_varmaps(&tmp.join(checkpoint::MODEL_WEIGHTS), varmaps)?;
+        for file in [tok, tmp.join(checkpoint::MODEL_WEIGHTS)] {
+            std::fs::File::open(&file).and_then(|f| f.sync_all()).map_err(|e| ModelError::file(&file, e))?;
+        }
+        Ok(())
+    })
+}
+
+/// Creates the directory `dir` with what `fill` writes into the empty
+/// temporary directory it is handed, whole or not at all: `fill` writes into
+/// a temporary sibling (`.NAME.tmp-PID`), which is then renamed to `dir`, so
+/// a kill or a failed write never leaves a directory that looks like a
+/// model but misses a file (the sibling is removed on failure). `dir` must
+/// not exist or be empty; a directory that holds anything is refused, never
+/// overwritten in place. `fill` should sync the files it writes.
+pub fn write_model_dir(dir: &Path, fill: impl FnOnce(&Path) -> Result<(), ModelError>) -> Result<(), ModelError> {
     if dir.file_name().is_none() {
         return Err(ModelError::file(dir, "a model directory needs a name (not `.`, `..` or `/`)"));
     }
@@ -632,20 +646,13 @@ pub fn save_model_dir(
         std::fs::remove_dir_all(&tmp).map_err(|e| ModelError::file(&tmp, e))?;
     }
     std::fs::create_dir(&tmp).map_err(|e| ModelError::file(&tmp, e))?;
-    let written = (|| {
-        cfg.save(&tmp.join(CONFIG_FILE))?;
-        let tok = tmp.join(TOKENIZER_FILE);
-        tokenizer.save(&tok).map_err(|e| ModelError::file(dir.join(TOKENIZER_FILE), e))?;
-        checkpoint::save_varmaps(&tmp.join(checkpoint::MODEL_WEIGHTS), varmaps)?;
-        for file in [tok, tmp.join(checkpoint::MODEL_WEIGHTS)] {
-            std::fs::File::open(&file).and_then(|f| f.sync_all()).map_err(|e| ModelError::file(&file, e))?;
-        }
+    let written = fill(&tmp).and_then(|()| {
         if existing_entries.is_some() {
             // An empty directory (e.g. a test's tempdir): replace it.
             std::fs::remove_dir(dir).map_err(|e| ModelError::file(dir, e))?;
         }
         std::fs::rename(&tmp, dir).map_err(|e| ModelError::file(dir, e))
-    })();
+    });
     if written.is_err() {
         let _ = std::fs::remove_dir_all(&tmp);
     }

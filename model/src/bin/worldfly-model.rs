@@ -8,6 +8,7 @@
 //! worldfly-model init --preset paper-reduced --out DIR   # a loadable model directory, random weights
 //! worldfly-model plan-once --model DIR            # load DIR as the server does, one Plan with imagined frames
 //! worldfly-model import-ltx-vae --diffusers VAE_DIR --model DIR   # real LTX-Video VAE weights into DIR
+//! worldfly-model average --models A B [C ...] --out DIR   # a weight average ("model soup") of fine-tuned models
 //! ```
 //!
 //! `bench-codec` builds the LTX-Video VAE at its real widths with seeded random
@@ -104,6 +105,20 @@ enum Cmd {
         diffusers: std::path::PathBuf,
         #[arg(long)]
         model: std::path::PathBuf,
+    },
+    /// Average the weights of models fine-tuned from the same start (a
+    /// "model soup"): one config, tokenizer and codec; writes a new model
+    /// directory with `average.json` naming its sources.
+    Average {
+        /// The model directories (at least two).
+        #[arg(long, num_args = 1.., required = true)]
+        models: Vec<std::path::PathBuf>,
+        /// One weight per model, comma-separated (default: equal weights).
+        #[arg(long, value_delimiter = ',')]
+        weights: Option<Vec<f64>>,
+        /// A new or empty directory.
+        #[arg(long)]
+        out: std::path::PathBuf,
     },
     /// Time the LTX-Video VAE (the paper preset's codec) at its real widths,
     /// random weights: encode and decode ms per frame.
@@ -463,6 +478,13 @@ fn main() -> Result<()> {
             let t = Instant::now();
             worldfly_model::codec::import_diffusers_vae(&diffusers, &model)?;
             println!("imported {} into {} in {:.1} s", diffusers.display(), model.display(), t.elapsed().as_secs_f64());
+            Ok(())
+        }
+        Cmd::Average { models, weights, out } => {
+            let t = Instant::now();
+            let record = worldfly_model::average::average_model_dirs(&models, weights.as_deref(), &out)?;
+            let w: Vec<String> = record.sources.iter().map(|s| format!("{} x {:.3}", s.model.display(), s.weight)).collect();
+            println!("wrote {}: {} tensors averaged over {} in {:.1} s", out.display(), record.tensors, w.join(", "), t.elapsed().as_secs_f64());
             Ok(())
         }
         Cmd::PlanOnce { model, denoising_steps } => plan_once(&model, denoising_steps),
