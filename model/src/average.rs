@@ -50,8 +50,11 @@ pub struct AveragedSource {
 pub struct AverageRecord {
     pub method: &'static str,
     pub sources: Vec<AveragedSource>,
-    /// Tensors averaged.
+    /// Tensors averaged (the policy's).
     pub tensors: usize,
+    /// Codec tensors inside `model.safetensors`, equal in every source and
+    /// copied (0 when the codec is a separate `vae.safetensors`).
+    pub codec_tensors_copied: usize,
 }
 
 /// The normalised weights of `n` sources: uniform when `weights` is `None`,
@@ -150,7 +153,8 @@ pub fn average_model_dirs(sources: &[PathBuf], weights: Option<&[f64]>, out: &Pa
             .zip(&weights)
             .map(|(dir, &weight)| Ok(AveragedSource { model: dir.clone(), weight, model_sha256: checkpoint::model_sha256(dir)? }))
             .collect::<Result<_, ModelError>>()?,
-        tensors: averaged.len(),
+        tensors: averaged.keys().filter(|n| !n.starts_with(CODEC_PREFIX)).count(),
+        codec_tensors_copied: averaged.keys().filter(|n| n.starts_with(CODEC_PREFIX)).count(),
     };
     let record_json = serde_json::to_vec_pretty(&record).map_err(|e| ModelError::file(out.join(AVERAGE_RECORD), e))?;
     crate::plan::write_model_dir(out, |tmp| {
@@ -207,7 +211,8 @@ mod tests {
         assert_eq!(record.sources.iter().map(|s| s.weight).collect::<Vec<_>>(), vec![0.75, 0.25]);
         let (wa, wb, wo) = (weights(&a), weights(&b), weights(&out));
         assert_eq!(wo.len(), wa.len());
-        assert_eq!(record.tensors, wa.len());
+        let codec = wa.keys().filter(|n| n.starts_with(CODEC_PREFIX)).count();
+        assert_eq!((record.tensors, record.codec_tensors_copied), (wa.len() - codec, codec));
         let mut policy = 0;
         for (name, o) in &wo {
             let expected = if name.starts_with(CODEC_PREFIX) {
@@ -225,6 +230,53 @@ mod tests {
         let json: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join(AVERAGE_RECORD)).unwrap()).unwrap();
         assert_eq!(json["sources"][1]["model"], serde_json::json!(b));
         assert_eq!(std::fs::read(out.join(TOKENIZER_FILE)).unwrap(), std::fs::read(a.join(TOKENIZER_FILE)).unwrap());
+    }
+
+    /// `sibling`'s weights with `edit` applied to the tensor map.
+    fn edited(from: &Path, to: &Path, edit: impl Fn(&mut HashMap<String, Tensor>)) {
+        sibling(from, to, |t| t.clone());
+        let mut w = weights(to);
+        edit(&mut w);
+        checkpoint::save_tensors(&to.join(MODEL_WEIGHTS), &w).unwrap();
+    }
+
+    #[test]
+    fn tensors_that_do_not_match_by_name_shape_or_dtype_are_refused_and_dtypes_are_kept() {
+        let t = tempfile::tempdir().unwrap();
+        let a = t.path().join("a");
+        tiny(&a, 1);
+        let name = weights(&a).keys().filter(|n| n.starts_with("transformer.")).min().unwrap().clone();
+        let out = t.path().join("out");
+        let cases: [(&str, Box<dyn Fn(&mut HashMap<String, Tensor>)>, &str); 3] = [
+            ("renamed", Box::new(|w| {
+                let v = w.remove(&name).unwrap();
+                w.insert(format!("{name}.renamed"), v);
+            }), "is not in"),
+            ("reshaped", Box::new(|w| {
+                let v = w[&name].unsqueeze(0).unwrap();
+                w.insert(name.clone(), v);
+            }), "tensor transformer."),
+            ("f16", Box::new(|w| {
+                let v = w[&name].to_dtype(DType::F16).unwrap();
+                w.insert(name.clone(), v);
+            }), "F16"),
+        ];
+        for (label, edit, expect) in cases {
+            let b = t.path().join(label);
+            edited(&a, &b, edit);
+            let err = average_model_dirs(&[a.clone(), b.clone()], None, &out).unwrap_err().to_string();
+            assert!(err.contains(expect) && err.contains(MODEL_WEIGHTS), "{label}: {err}");
+            assert!(!out.exists(), "{label}: nothing written");
+        }
+        // Two models whose policy is stored in f16 average to f16.
+        let (h1, h2) = (t.path().join("h1"), t.path().join("h2"));
+        sibling(&a, &h1, |t| t.to_dtype(DType::F16).unwrap());
+        sibling(&a, &h2, |t| (t.to_dtype(DType::F32).unwrap() + 1.0).unwrap().to_dtype(DType::F16).unwrap());
+        average_model_dirs(&[h1.clone(), h2.clone()], None, &out).unwrap();
+        let (w1, wo) = (weights(&h1), weights(&out));
+        assert_eq!(wo[&name].dtype(), DType::F16);
+        let expected = (w1[&name].to_dtype(DType::F32).unwrap() + 0.5).unwrap();
+        assert!(max_abs_diff(&wo[&name].to_dtype(DType::F32).unwrap(), &expected) < 1e-2);
     }
 
     #[test]

@@ -78,7 +78,7 @@ fn is_decision(a: Primitive) -> bool {
 /// 3 m steps over at least `metres` (see the [module docs](self)); `metres
 /// <= 0` returns them unchanged.
 pub fn slow_approach(actions: &[Primitive], metres: f64) -> Vec<Primitive> {
-    // How many 3 m moves replace each action; 1 for "keep it".
+    // How many 3 m moves replace each action; 0 keeps it as it is.
     let mut split_into = vec![0usize; actions.len()];
     if metres > 0.0 {
         for (i, &a) in actions.iter().enumerate() {
@@ -137,13 +137,20 @@ const SAME_END_M: f64 = 1e-6;
 /// `Err` says why not (the caller keeps the original).
 pub fn slowed_demonstration(ctx: &MapContext, e: &Episode, metres: f64) -> Result<Episode, String> {
     let actions = slow_approach(&e.expert_actions, metres);
+    check_same_flight(ctx, e, &actions)?;
+    Ok(Episode { expert_actions: actions, ..e.clone() })
+}
+
+/// Checks that `slowed` replaces `e`'s demonstration faithfully: both fly
+/// from `e.start` without collision and end at the same pose.
+fn check_same_flight(ctx: &MapContext, e: &Episode, slowed: &[Primitive]) -> Result<(), String> {
     let original = replay_positions(ctx, e, &e.expert_actions).map_err(|why| format!("the original demonstration: {why}"))?;
-    let slowed = replay_positions(ctx, e, &actions).map_err(|why| format!("the slowed demonstration: {why}"))?;
+    let slowed = replay_positions(ctx, e, slowed).map_err(|why| format!("the slowed demonstration: {why}"))?;
     let (a, b) = (original[original.len() - 1], slowed[slowed.len() - 1]);
     if dist3(a, b) > SAME_END_M {
         return Err(format!("the slowed demonstration ends {:.3e} m from the original's end", dist3(a, b)));
     }
-    Ok(Episode { expert_actions: actions, ..e.clone() })
+    Ok(())
 }
 
 /// What [`slow_approaches`] did.
@@ -274,6 +281,18 @@ mod tests {
         let err = slowed_demonstration(ctx, &e, 9.0).unwrap_err();
         assert!(err.contains("the original demonstration") && err.contains("Stop before the end"), "{err}");
         let (kept, summary) = slow_approaches(&b, vec![e.clone()], 9.0);
+        // A slowed flight that ends elsewhere (one 3 m move dropped) or
+        // cannot be flown (a Stop first) is refused, naming the slowed one.
+        let good = b.generate(Split::Train, 0, 1).unwrap().remove(0);
+        let mut short = slow_approach(&good.expert_actions, 9.0);
+        let k = short.iter().position(|&a| a == F3).expect("a slowed move");
+        short.remove(k);
+        let err = check_same_flight(ctx, &good, &short).unwrap_err();
+        assert!(err.contains("the slowed demonstration ends") && err.contains("from the original's end"), "{err}");
+        let stops_early = [vec![Stop], slow_approach(&good.expert_actions, 9.0)].concat();
+        let err = check_same_flight(ctx, &good, &stops_early).unwrap_err();
+        assert!(err.contains("the slowed demonstration: step 0: Stop before the end"), "{err}");
+        assert_eq!(check_same_flight(ctx, &good, &slow_approach(&good.expert_actions, 9.0)), Ok(()));
         assert_eq!(kept, vec![e.clone()]);
         assert_eq!(summary.kept.len(), 1);
         assert_eq!(summary.kept[0].0, e.id);

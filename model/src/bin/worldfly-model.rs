@@ -484,7 +484,8 @@ fn main() -> Result<()> {
             let t = Instant::now();
             let record = worldfly_model::average::average_model_dirs(&models, weights.as_deref(), &out)?;
             let w: Vec<String> = record.sources.iter().map(|s| format!("{} x {:.3}", s.model.display(), s.weight)).collect();
-            println!("wrote {}: {} tensors averaged over {} in {:.1} s", out.display(), record.tensors, w.join(", "), t.elapsed().as_secs_f64());
+            let codec = if record.codec_tensors_copied > 0 { format!(" ({} codec tensors copied)", record.codec_tensors_copied) } else { String::new() };
+            println!("wrote {}: {} tensors averaged{codec} over {} in {:.1} s", out.display(), record.tensors, w.join(", "), t.elapsed().as_secs_f64());
             Ok(())
         }
         Cmd::PlanOnce { model, denoising_steps } => plan_once(&model, denoising_steps),
