@@ -27,6 +27,20 @@
 //!   voting for its own predictions, as in the paper's formulation.
 //!
 //! Call [`ActionVoter::reset`] at the start of every episode.
+//!
+//! # What the decay changes at `m = 4`
+//!
+//! With four votes the weights only matter where they overturn a count. A
+//! single newest vote (weight 1) loses to two older ones unless `alpha` is
+//! at least 0.2812, the root of `e^(-2 alpha) + e^(-3 alpha) = 1` (the two
+//! oldest); every two-against-two tie goes to the pair holding the newest
+//! vote whatever `alpha` is. So every `alpha` below 0.2812, the paper's 0.2
+//! included, decides exactly as a plain majority of the valid votes with
+//! ties to the newest; and at `alpha = 1` the newest valid vote always wins
+//! (the three older ones weigh at most 0.553), which is no voting at all
+//! except where the newest chunk is invalid for this step. Checked over
+//! every combination of votes by
+//! `tests::below_0_2812_the_decay_is_a_majority_vote_and_at_1_the_newest_wins`.
 
 use std::collections::VecDeque;
 
@@ -174,6 +188,44 @@ mod tests {
 
     fn some(v: &[Primitive]) -> Vec<Option<Primitive>> {
         v.iter().copied().map(Some).collect()
+    }
+
+    /// The action a voter with `decay` executes at the fourth step when the
+    /// chunk from `k` steps ago votes `votes[k]` for it.
+    fn fourth_step_vote(decay: f64, votes: [Option<Primitive>; 4]) -> Option<Primitive> {
+        let mut v = ActionVoter::new(4, decay);
+        let mut last = None;
+        for step in 0..4 {
+            let k = 3 - step;
+            let mut chunk = vec![Some(Stop); 4];
+            chunk[k] = votes[k];
+            last = v.vote(&chunk);
+        }
+        last
+    }
+
+    #[test]
+    fn below_0_2812_the_decay_is_a_majority_vote_and_at_1_the_newest_wins() {
+        let options = [None, Some(Forward9m), Some(TurnLeft30), Some(TurnRight30)];
+        let majority = |votes: [Option<Primitive>; 4]| -> Option<Primitive> {
+            let count = |p: Primitive| votes.iter().filter(|v| **v == Some(p)).count();
+            let best = votes.iter().flatten().map(|&p| count(p)).max()?;
+            votes.iter().flatten().copied().find(|&p| count(p) == best)
+        };
+        let (mut all, mut overturned_above) = (0, 0);
+        for i in 0..4usize.pow(4) {
+            let votes = [0, 1, 2, 3].map(|k| options[(i / 4usize.pow(k)) % 4]);
+            all += 1;
+            for decay in [0.0, 0.2, 0.28] {
+                assert_eq!(fourth_step_vote(decay, votes), majority(votes), "alpha {decay}, votes {votes:?}");
+            }
+            if fourth_step_vote(0.29, votes) != majority(votes) {
+                overturned_above += 1;
+            }
+            assert_eq!(fourth_step_vote(1.0, votes), votes.iter().flatten().next().copied(), "alpha 1, votes {votes:?}");
+        }
+        assert_eq!(all, 256);
+        assert!(overturned_above > 0, "at alpha 0.29 one newest vote beats the two oldest");
     }
 
     #[test]
