@@ -90,7 +90,8 @@ pub fn average_model_dirs(sources: &[PathBuf], weights: Option<&[f64]>, out: &Pa
     }
     let weights = normalised_weights(sources.len(), weights)?;
     let first = &sources[0];
-    let config: serde_json::Value = serde_json::from_slice(&read(&first.join(CONFIG_FILE))?).map_err(|e| ModelError::file(first.join(CONFIG_FILE), e))?;
+    let config_bytes = read(&first.join(CONFIG_FILE))?;
+    let config: serde_json::Value = serde_json::from_slice(&config_bytes).map_err(|e| ModelError::file(first.join(CONFIG_FILE), e))?;
     let tokenizer = read(&first.join(TOKENIZER_FILE))?;
     let vae = first.join(VAE_WEIGHTS);
     let vae = if vae.is_file() { Some(read(&vae)?) } else { None };
@@ -158,7 +159,7 @@ pub fn average_model_dirs(sources: &[PathBuf], weights: Option<&[f64]>, out: &Pa
     };
     let record_json = serde_json::to_vec_pretty(&record).map_err(|e| ModelError::file(out.join(AVERAGE_RECORD), e))?;
     crate::plan::write_model_dir(out, |tmp| {
-        let mut files = vec![(CONFIG_FILE, read(&first.join(CONFIG_FILE))?), (TOKENIZER_FILE, tokenizer.clone()), (AVERAGE_RECORD, record_json.clone())];
+        let mut files = vec![(CONFIG_FILE, config_bytes.clone()), (TOKENIZER_FILE, tokenizer.clone()), (AVERAGE_RECORD, record_json.clone())];
         if let Some(v) = &vae {
             files.push((VAE_WEIGHTS, v.clone()));
         }
